@@ -1,0 +1,234 @@
+"""The ``pldmm`` command line: parses, prints, exits. No logic beyond wiring.
+
+Exit codes: 0 success, 1 failure of the work, 2 bad usage or bad input (one clear line on
+stderr, nothing written to the lake).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from lake.errors import LakeError
+from lake.store import Lake
+from pipelines.errors import PipelineError
+from pipelines.progress import Reporter
+from pipelines.runner import run_pipeline
+from pipelines.spec import load_spec
+from pipelines.stages import check_stage, make_context, run_stage
+from pldmm_offline.data import DataError
+from pldmm_offline.families import UnknownFamilyError, list_families
+
+DEFAULT_LAKE = "lake-data"
+BAD_INPUT = (PipelineError, LakeError, UnknownFamilyError, DataError)
+
+app = typer.Typer(
+    name="pldmm",
+    help="PLDMM offline meta-RL: staged pipelines over a file-based lake.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+lake_app = typer.Typer(help="Inspect the lake.", no_args_is_help=True)
+app.add_typer(lake_app, name="lake")
+out = Console()
+err = Console(stderr=True)
+
+LakeOpt = Annotated[
+    str,
+    typer.Option(
+        "--lake",
+        envvar="PLDMM_LAKE",
+        help="Lake root folder (default ./lake-data, or $PLDMM_LAKE).",
+    ),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a config value: section.key=value (repeatable)."),
+]
+PipelineArg = Annotated[
+    Path, typer.Argument(help="Pipeline file (TOML), e.g. pipelines/quickstart.toml.")
+]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output on stderr.")]
+
+
+def guarded(fn):
+    """Turn bad-input errors into one line on stderr and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except BAD_INPUT as e:
+            err.print(f"error: {e}", highlight=False, markup=False)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def _fmt(s: dict) -> str:
+    return f"{s['mean']:.4g} ± {s['std']:.3g}"
+
+
+def print_results(results: list[dict]) -> None:
+    table = Table(title="PLDMM on the test dynamics")
+    for col in ("param", "range", "prediction error", "per-step error", "MPC return"):
+        table.add_column(col, justify="right")
+    for r in results:
+        table.add_row(
+            f"{r['param']:g}",
+            "inside" if r["in_range"] else "outside",
+            _fmt(r["prediction_error"]),
+            _fmt(r["prediction_error_per_step"]),
+            _fmt(r["mpc_return"]),
+        )
+    out.print(table)
+
+
+@app.command()
+@guarded
+def run(
+    pipeline: PipelineArg,
+    lake: LakeOpt = DEFAULT_LAKE,
+    force: Annotated[
+        list[str] | None,
+        typer.Option("--force", help="Redo this stage even if cached (repeatable)."),
+    ] = None,
+    set_: SetOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run every stage of PIPELINE in order, reusing cached artifacts."""
+    spec = load_spec(pipeline, set_ or [])
+    for s in force or []:
+        check_stage(s)
+    result = run_pipeline(spec, Lake(lake), force or [], Reporter(enabled=not quiet))
+    if as_json:
+        sys.stdout.write(json.dumps(result.to_json(), indent=2) + "\n")
+    else:
+        print_results(result.results)
+
+
+def _stage_command(stage: str, doc: str):
+    @guarded
+    def command(
+        pipeline: PipelineArg,
+        lake: LakeOpt = DEFAULT_LAKE,
+        force: Annotated[bool, typer.Option("--force", help="Redo even if cached.")] = False,
+        set_: SetOpt = None,
+        quiet: QuietOpt = False,
+    ) -> None:
+        spec = load_spec(pipeline, set_ or [])
+        ctx = make_context(Lake(lake), spec, Reporter(enabled=not quiet))
+        o = run_stage(ctx, stage, force=force)
+        art = ctx.lake.get(ctx.keys[stage].kind, o.key)
+        sys.stdout.write(
+            json.dumps(
+                {
+                    "stage": stage,
+                    "key": o.key,
+                    "cached": o.cached,
+                    "seconds": round(o.seconds, 3),
+                    "path": str(art.path),
+                    "metrics": art.metrics,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
+
+    command.__doc__ = doc
+    command.__name__ = stage
+    app.command(name=stage)(command)
+
+
+for _stage, _doc in {
+    "behavior": "Train the behavior policy on the nominal task (SB3) and record its return.",
+    "collect": "Collect ε-mixed trajectories in every train and test task (Parquet, per task).",
+    "train": "Train the meta-model (encoder, decoder, reward model); resumes from checkpoints.",
+    "adapt": "Infer K fixed latents per test task from its K test trajectories.",
+    "evaluate": "Prediction error (§5.3) and MPC return (§5.4) on every test task.",
+}.items():
+    _stage_command(_stage, _doc)
+
+
+@app.command()
+def families(as_json: Annotated[bool, typer.Option("--json")] = False) -> None:
+    """List the registered task families."""
+    rows = []
+    for f in list_families():
+        env = f.env(f.nominal)
+        rows.append(
+            {
+                "name": f.name,
+                "params": list(f.params),
+                "train_tasks": [dict(t) for t in f.train_tasks],
+                "test_tasks": [dict(t) for t in f.test_tasks],
+                "observation_space": str(env.observation_space),
+                "action_space": str(env.action_space),
+                "varies": f.varies,
+            }
+        )
+        env.close()
+    if as_json:
+        sys.stdout.write(json.dumps(rows, indent=2) + "\n")
+        return
+    table = Table(title="task families")
+    for col in ("name", "params", "train", "test", "varies"):
+        table.add_column(col)
+    for r in rows:
+        fmt = lambda ts: ", ".join(",".join(f"{v:g}" for v in t.values()) for t in ts)  # noqa: E731
+        table.add_row(
+            r["name"],
+            ",".join(r["params"]),
+            fmt(r["train_tasks"]),
+            fmt(r["test_tasks"]),
+            r["varies"],
+        )
+    out.print(table)
+
+
+@lake_app.command("ls")
+@guarded
+def lake_ls(
+    lake: LakeOpt = DEFAULT_LAKE, as_json: Annotated[bool, typer.Option("--json")] = False
+) -> None:
+    """List the committed artifacts."""
+    if not os.path.isdir(lake):
+        raise LakeError(f"no lake at {lake!r}")
+    arts = Lake(lake, create=False).list()
+    rows = [
+        {
+            "kind": a.kind,
+            "key": a.key,
+            "stage": a.manifest["inputs"].get("stage"),
+            "created": a.manifest["created"],
+            "bytes": sum(f["bytes"] for f in a.manifest["files"].values()),
+        }
+        for a in arts
+    ]
+    if as_json:
+        sys.stdout.write(json.dumps(rows, indent=2) + "\n")
+        return
+    table = Table(title=f"lake {lake}")
+    for col in ("kind", "key", "stage", "created", "bytes"):
+        table.add_column(col)
+    for r in rows:
+        table.add_row(r["kind"], r["key"], str(r["stage"]), r["created"], str(r["bytes"]))
+    out.print(table)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

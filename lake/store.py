@@ -1,0 +1,207 @@
+"""The lake: a folder of artifacts, each committed atomically with a manifest written last.
+
+Layout under the root::
+
+    _lake.json                      marker with the schema version (what makes a folder a lake)
+    <kind>/<key>/                   one committed artifact: its files and _manifest.json
+    <kind>/.tmp-<key>-<nonce>/      an artifact being written (never read)
+    _work/<kind>/<key>/             resumable scratch state of an unfinished stage (checkpoints)
+
+Commit protocol: files are written into a temporary sibling; the manifest (inputs, file list with
+sizes and sha256, metrics) is written last; the folder is renamed into place. Readers trust only
+folders with a manifest, so a stage killed at any moment leaves nothing that looks complete. If
+another process committed the same key first, the rename fails and the first commit is kept.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import re
+import shutil
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import LakeError, MissingArtifactError
+
+SCHEMA_VERSION = 1
+MARKER = "_lake.json"
+MANIFEST = "_manifest.json"
+KINDS = ("policies", "datasets", "models", "adapted", "evals", "reports")
+_KEY = re.compile(r"^[0-9a-f]{8,64}$")
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Artifact:
+    """A committed artifact: its folder and its manifest."""
+
+    kind: str
+    key: str
+    path: Path
+    manifest: dict
+
+    def file(self, name: str) -> Path:
+        return self.path / name
+
+    @property
+    def metrics(self) -> dict:
+        return self.manifest.get("metrics", {})
+
+
+class ArtifactWriter:
+    """Handed out by :meth:`Lake.commit`: a temporary folder plus the metrics to record."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.metrics: dict = {}
+        self.row_counts: dict[str, int] = {}
+
+    def file(self, name: str) -> Path:
+        p = self.path / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+
+class Lake:
+    """A local lake rooted at ``root``.
+
+    Args:
+        root: the lake folder. A missing or empty folder becomes a new lake; an existing folder
+            must carry the lake marker, so that a typo never scatters artifacts in a random place.
+    """
+
+    def __init__(self, root: str | os.PathLike, create: bool = True) -> None:
+        self.root = Path(root)
+        marker = self.root / MARKER
+        if self.root.exists() and not self.root.is_dir():
+            raise LakeError(f"lake path {str(self.root)!r} is a file, not a lake folder")
+        if marker.is_file():
+            try:
+                info = json.loads(marker.read_text())
+            except (OSError, ValueError) as e:
+                raise LakeError(f"lake marker {marker} is unreadable: {e}") from None
+            if info.get("schema_version") != SCHEMA_VERSION:
+                raise LakeError(
+                    f"lake {str(self.root)!r} has schema version {info.get('schema_version')}, "
+                    f"this pldmm reads version {SCHEMA_VERSION}"
+                )
+        elif self.root.is_dir() and any(self.root.iterdir()):
+            raise LakeError(
+                f"{str(self.root)!r} is not a lake (no {MARKER}) and is not empty; "
+                "pass an empty or new folder with --lake"
+            )
+        elif create:
+            self.root.mkdir(parents=True, exist_ok=True)
+            tmp = self.root / f".{MARKER}.{uuid.uuid4().hex}"
+            tmp.write_text(json.dumps({"schema_version": SCHEMA_VERSION}) + "\n")
+            os.replace(tmp, marker)
+        else:
+            raise LakeError(f"no lake at {str(self.root)!r}")
+
+    # ----- paths -----------------------------------------------------------------------
+    def _check(self, kind: str, key: str) -> None:
+        if kind not in KINDS:
+            raise LakeError(f"unknown artifact kind {kind!r} (known: {', '.join(KINDS)})")
+        if not _KEY.match(key):
+            raise LakeError(f"bad artifact key {key!r}: expected 8-64 lowercase hex digits")
+
+    def path(self, kind: str, key: str) -> Path:
+        self._check(kind, key)
+        return self.root / kind / key
+
+    def work_dir(self, kind: str, key: str) -> Path:
+        """Scratch space that survives a killed run (checkpoints); removed on commit."""
+        self._check(kind, key)
+        p = self.root / "_work" / kind / key
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+
+    # ----- reading ---------------------------------------------------------------------
+    def exists(self, kind: str, key: str) -> bool:
+        return (self.path(kind, key) / MANIFEST).is_file()
+
+    def get(self, kind: str, key: str) -> Artifact:
+        path = self.path(kind, key)
+        try:
+            manifest = json.loads((path / MANIFEST).read_text())
+        except FileNotFoundError:
+            raise MissingArtifactError(f"no {kind} artifact {key} in lake {self.root}") from None
+        except ValueError as e:
+            raise LakeError(f"manifest of {kind}/{key} is corrupt: {e}") from None
+        return Artifact(kind, key, path, manifest)
+
+    def list(self, kind: str | None = None) -> list[Artifact]:
+        kinds = [kind] if kind else list(KINDS)
+        out = []
+        for k in kinds:
+            folder = self.root / k
+            if not folder.is_dir():
+                continue
+            for p in sorted(folder.iterdir()):
+                if _KEY.match(p.name) and (p / MANIFEST).is_file():
+                    out.append(self.get(k, p.name))
+        return out
+
+    # ----- writing ---------------------------------------------------------------------
+    @contextlib.contextmanager
+    def commit(
+        self, kind: str, key: str, inputs: dict, replace: bool = False
+    ) -> Iterator[ArtifactWriter]:
+        """Write an artifact atomically. On an exception nothing is committed.
+
+        ``inputs`` (the key's inputs, JSON-able) are recorded in the manifest. With ``replace``
+        an existing artifact of this key is swapped out only once the new one is complete
+        (``--force``), so a failed redo keeps the old one.
+        """
+        final = self.path(kind, key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.parent / f".tmp-{key}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        writer = ArtifactWriter(tmp)
+        try:
+            yield writer
+            files = {
+                str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
+                for p in sorted(tmp.rglob("*"))
+                if p.is_file()
+            }
+            manifest = {
+                "schema_version": SCHEMA_VERSION,
+                "kind": kind,
+                "key": key,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "inputs": inputs,
+                "files": files,
+                "row_counts": writer.row_counts,
+                "metrics": writer.metrics,
+            }
+            (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+            if replace and final.exists():
+                trash = final.parent / f".trash-{key}-{uuid.uuid4().hex[:8]}"
+                os.rename(final, trash)
+                os.rename(tmp, final)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                try:
+                    os.rename(tmp, final)
+                except OSError:
+                    if not (final / MANIFEST).is_file():
+                        raise
+                    shutil.rmtree(tmp)  # another process committed this key first: keep theirs
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        shutil.rmtree(self.root / "_work" / kind / key, ignore_errors=True)

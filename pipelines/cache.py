@@ -1,0 +1,91 @@
+"""Stage cache keys: sha256 of the canonical JSON of everything that changes an artifact.
+
+A key hashes {stage, stage version, the resolved config fields the stage uses, upstream
+artifact keys, the lake schema version, versions of the libraries that change the output}.
+Paths, worker counts and log settings are never part of it. Keys depend on *inputs*, not on
+content, so every key of a pipeline is known before anything runs (:func:`plan`), and a stage
+run alone can say exactly which upstream artifact it misses.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from importlib.metadata import version
+
+from lake.store import SCHEMA_VERSION
+
+from .spec import PipelineSpec
+
+KEY_LENGTH = 24  # hex digits kept in folder names (96 bits)
+
+# Bump a stage's version when its code changes what it writes.
+STAGE_VERSIONS = {"behavior": 1, "collect": 1, "train": 1, "adapt": 1, "evaluate": 1}
+STAGES = tuple(STAGE_VERSIONS)
+KINDS = {
+    "behavior": "policies",
+    "collect": "datasets",
+    "train": "models",
+    "adapt": "adapted",
+    "evaluate": "evals",
+}
+_LIBS = {
+    "behavior": ("torch", "stable-baselines3", "gymnasium"),
+    "collect": ("torch", "stable-baselines3", "gymnasium", "numpy"),
+    "train": ("torch", "numpy"),
+    "adapt": ("torch",),
+    "evaluate": ("torch", "gymnasium", "numpy"),
+}
+
+
+def canonical_json(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+@dataclass(frozen=True)
+class StageKey:
+    stage: str
+    key: str
+    inputs: dict  # what the key hashes; recorded in the manifest
+
+    @property
+    def kind(self) -> str:
+        return KINDS[self.stage]
+
+
+def stage_key(stage: str, config: dict, upstream: dict[str, str]) -> StageKey:
+    inputs = {
+        "stage": stage,
+        "stage_version": STAGE_VERSIONS[stage],
+        "config": config,
+        "upstream": upstream,
+        "schema_version": SCHEMA_VERSION,
+        "libraries": {lib: version(lib) for lib in _LIBS[stage]},
+    }
+    digest = hashlib.sha256(canonical_json(inputs).encode()).hexdigest()[:KEY_LENGTH]
+    return StageKey(stage, digest, inputs)
+
+
+def plan(spec: PipelineSpec) -> dict[str, StageKey]:
+    """The key of every stage of ``spec``, upstream first."""
+    fam = {"family": spec.family}
+    keys: dict[str, StageKey] = {}
+    keys["behavior"] = stage_key("behavior", {**fam, **spec.behavior.to_dict()}, {})
+    keys["collect"] = stage_key(
+        "collect", {**fam, **spec.collect.to_dict()}, {"behavior": keys["behavior"].key}
+    )
+    keys["train"] = stage_key(
+        "train",
+        {"model": spec.model.to_dict(), "train": spec.train.to_dict()},
+        {"collect": keys["collect"].key},
+    )
+    keys["adapt"] = stage_key(
+        "adapt",
+        spec.adapt.to_dict(),
+        {"train": keys["train"].key, "collect": keys["collect"].key},
+    )
+    keys["evaluate"] = stage_key(
+        "evaluate", {**fam, **spec.evaluate.to_dict()}, {"adapt": keys["adapt"].key}
+    )
+    return keys

@@ -1,0 +1,57 @@
+"""Run a whole pipeline: every stage in order, reusing cached artifacts."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from lake.store import Lake
+
+from .cache import STAGES
+from .progress import Reporter
+from .spec import PipelineSpec
+from .stages import StageOutcome, check_stage, make_context, run_stage
+
+
+@dataclass(frozen=True)
+class RunResult:
+    stages: dict[str, StageOutcome]
+    results: list[dict]  # one row per test task (from the evaluate artifact)
+
+    def to_json(self) -> dict:
+        """The ``pldmm run --json`` document."""
+        return {
+            "stages": {
+                s.stage: {"key": s.key, "cached": s.cached, "seconds": round(s.seconds, 3)}
+                for s in self.stages.values()
+            },
+            "results": [
+                {
+                    "param": r["param"],
+                    "params": r["params"],
+                    "in_range": r["in_range"],
+                    "prediction_error": r["prediction_error"],
+                    "prediction_error_per_step": r["prediction_error_per_step"],
+                    "mpc_return": r["mpc_return"],
+                }
+                for r in self.results
+            ],
+        }
+
+
+def run_pipeline(
+    spec: PipelineSpec, lake: Lake, force: Iterable[str] = (), reporter: Reporter | None = None
+) -> RunResult:
+    """Run every stage of ``spec`` in order; stages named in ``force`` are redone."""
+    forced = {check_stage(s) for s in force}
+    ctx = make_context(lake, spec, reporter or Reporter())
+    outcomes = {}
+    for stage in STAGES:
+        outcomes[stage] = run_stage(ctx, stage, force=stage in forced)
+        o = outcomes[stage]
+        ctx.reporter.log(
+            f"[{stage}] {'cached' if o.cached else f'done in {o.seconds:.1f}s'} ({o.key})"
+        )
+    k = ctx.keys["evaluate"]
+    results = lake.get(k.kind, k.key).metrics["results"]
+    return RunResult(outcomes, results)

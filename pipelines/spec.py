@@ -1,0 +1,148 @@
+"""Pipeline files (TOML) -> a resolved, typed :class:`PipelineSpec`.
+
+This is the one place where TOML is read. A pipeline file has a ``[pipeline]`` table (name,
+family, seed, device) and one optional table per stage; every key of a stage table must be a
+field of that stage's config dataclass. Precedence: ``--set section.key=value`` options >
+pipeline file > dataclass defaults. ``[pipeline].seed`` is the seed of every stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+
+from pldmm_offline.adaptation import AdaptConfig
+from pldmm_offline.behavior import BehaviorConfig
+from pldmm_offline.collection import QUALITIES, CollectConfig
+from pldmm_offline.evaluation import EvaluateConfig
+from pldmm_offline.families import get_family
+from pldmm_offline.model import MetaModelConfig
+from pldmm_offline.training import TrainConfig
+
+from .errors import PipelineError
+
+SECTIONS: dict[str, type] = {
+    "behavior": BehaviorConfig,
+    "collect": CollectConfig,
+    "model": MetaModelConfig,
+    "train": TrainConfig,
+    "adapt": AdaptConfig,
+    "evaluate": EvaluateConfig,
+}
+PIPELINE_KEYS = {"name": str, "family": str, "seed": int, "device": str}
+
+
+@dataclass(frozen=True)
+class PipelineSpec:
+    name: str
+    family: str
+    seed: int
+    device: str
+    behavior: BehaviorConfig
+    collect: CollectConfig
+    model: MetaModelConfig
+    train: TrainConfig
+    adapt: AdaptConfig
+    evaluate: EvaluateConfig
+
+
+def _coerce(where: str, value, annotation):
+    """Check a TOML value against a dataclass field's type (ints are accepted for floats)."""
+    origin = typing.get_origin(annotation)
+    if origin is typing.Literal:
+        if value not in typing.get_args(annotation):
+            raise PipelineError(f"{where}: {value!r} is not one of {typing.get_args(annotation)}")
+        return value
+    base = origin or annotation
+    if base is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if base is int and isinstance(value, float) and value.is_integer():
+        return int(value)  # 2e5 in TOML is a float
+    if base in (int, float) and isinstance(value, bool):
+        raise PipelineError(f"{where}: expected a number, got {value!r}")
+    if not isinstance(value, base):
+        raise PipelineError(f"{where}: expected {base.__name__}, got {value!r}")
+    return value
+
+
+def _build(section: str, cls: type, table: dict, seed: int):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise PipelineError(
+            f"[{section}] has unknown keys {unknown} (known: {', '.join(sorted(names))})"
+        )
+    values = {k: _coerce(f"[{section}].{k}", v, hints[k]) for k, v in table.items()}
+    if "seed" in names:
+        values.setdefault("seed", seed)
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as e:
+        raise PipelineError(f"[{section}]: {e}") from None
+
+
+def parse_override(text: str) -> tuple[str, str, object]:
+    """``section.key=value`` -> (section, key, TOML-parsed value; a bare word is a string)."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise PipelineError(f"bad --set {text!r}: expected section.key=value")
+    lhs, raw = text.split("=", 1)
+    section, key = lhs.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return section, key, value
+
+
+def load_spec(path: str | Path, overrides: typing.Sequence[str] = ()) -> PipelineSpec:
+    """Read and check a pipeline file; raise :class:`PipelineError` with one clear line."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise PipelineError(f"pipeline file {str(path)!r} not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise PipelineError(f"cannot read pipeline file {str(path)!r}: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise PipelineError(f"malformed pipeline file {str(path)!r}: {e}") from None
+    return spec_from_dict(doc, overrides, default_name=path.stem)
+
+
+def spec_from_dict(
+    doc: dict, overrides: typing.Sequence[str] = (), default_name: str = "pipeline"
+) -> PipelineSpec:
+    doc = {k: dict(v) if isinstance(v, dict) else v for k, v in doc.items()}
+    for text in overrides:
+        section, key, value = parse_override(text)
+        doc.setdefault(section, {})[key] = value
+    unknown = sorted(set(doc) - set(SECTIONS) - {"pipeline"})
+    if unknown:
+        raise PipelineError(f"unknown sections {unknown} (known: pipeline, {', '.join(SECTIONS)})")
+    for section, table in doc.items():
+        if not isinstance(table, dict):
+            raise PipelineError(f"{section!r} must be a table ([{section}])")
+    head = doc.get("pipeline", {})
+    bad = sorted(set(head) - set(PIPELINE_KEYS))
+    if bad:
+        raise PipelineError(f"[pipeline] has unknown keys {bad} (known: {sorted(PIPELINE_KEYS)})")
+    head = {k: _coerce(f"[pipeline].{k}", v, PIPELINE_KEYS[k]) for k, v in head.items()}
+    if "family" not in head:
+        raise PipelineError('[pipeline] must name a family, e.g. family = "cartpole_force"')
+    get_family(head["family"])  # raises UnknownFamilyError
+    seed = head.get("seed", 0)
+    configs = {s: _build(s, cls, doc.get(s, {}), seed) for s, cls in SECTIONS.items()}
+    if configs["collect"].quality not in QUALITIES:
+        raise PipelineError(
+            f"[collect].quality {configs['collect'].quality!r} is not one of {sorted(QUALITIES)}"
+        )
+    return PipelineSpec(
+        name=head.get("name", default_name),
+        family=head["family"],
+        seed=seed,
+        device=head.get("device", "cpu"),
+        **configs,
+    )

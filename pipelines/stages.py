@@ -1,0 +1,333 @@
+"""The stages of a PLDMM pipeline: each reads its upstream artifacts and commits one artifact.
+
+behavior -> collect -> train -> adapt -> evaluate  (DESIGN.md's data flow; paper §4, §5.3-5.4)
+
+Each stage is a function ``(ctx, writer) -> None`` that writes files and metrics into the
+artifact being committed; :func:`run_stage` wraps it with the cache (a hit does no work) and the
+atomic commit of :class:`lake.store.Lake`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import version
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+from lake.errors import MissingArtifactError
+from lake.store import SCHEMA_VERSION, ArtifactWriter, Lake
+from lake.transitions import read_task, write_task
+from pldmm_offline.adaptation import PersonalizedModel, adapt
+from pldmm_offline.behavior import BehaviorPolicy, train_behavior
+from pldmm_offline.collection import collect_task, epsilon_of
+from pldmm_offline.data import Transitions
+from pldmm_offline.evaluation import Summary, episode_returns, mpc_return, prediction_error
+from pldmm_offline.families import TaskFamily, get_family, task_label
+from pldmm_offline.model import MetaModel, MetaModelConfig
+from pldmm_offline.planning import RandomShootingConfig, RandomShootingMPC
+from pldmm_offline.training import Trainer, build_model
+
+from .cache import STAGES, StageKey, plan
+from .errors import PipelineError
+from .progress import Reporter
+from .spec import PipelineSpec
+
+
+@dataclass
+class StageContext:
+    lake: Lake
+    spec: PipelineSpec
+    keys: dict[str, StageKey]
+    reporter: Reporter
+
+    @property
+    def family(self) -> TaskFamily:
+        return get_family(self.spec.family)
+
+    def upstream(self, stage: str):
+        """The committed artifact of ``stage``; a clear error if it has not been run."""
+        k = self.keys[stage]
+        try:
+            return self.lake.get(k.kind, k.key)
+        except MissingArtifactError:
+            raise MissingArtifactError(
+                f"missing upstream artifact: stage {stage!r} ({k.kind}/{k.key}) is not in the "
+                f"lake; run `pldmm {stage}` or `pldmm run` first"
+            ) from None
+
+
+@dataclass(frozen=True)
+class StageOutcome:
+    stage: str
+    key: str
+    cached: bool
+    seconds: float
+
+
+def task_ids(family: TaskFamily) -> list[tuple[str, str, dict]]:
+    """``(task_id, split, params)`` of every train and test task, in order."""
+    out = [(f"train-{i:02d}", "train", dict(t)) for i, t in enumerate(family.train_tasks)]
+    out += [(f"test-{i:02d}", "test", dict(t)) for i, t in enumerate(family.test_tasks)]
+    return out
+
+
+def _seed(base: int, *salt: int) -> int:
+    return int(np.random.SeedSequence([base, *salt]).generate_state(1)[0])
+
+
+# ----- behavior ---------------------------------------------------------------------------
+class _BarCallback(BaseCallback):
+    def __init__(self, bar) -> None:
+        super().__init__()
+        self.bar = bar
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.num_timesteps)
+        return True
+
+
+def _act_numpy(policy: Callable[[np.ndarray], np.ndarray]):
+    return lambda obs: torch.as_tensor(np.asarray(policy(obs.numpy())))
+
+
+def stage_behavior(ctx: StageContext, w: ArtifactWriter) -> None:
+    cfg, fam = ctx.spec.behavior, ctx.family
+    env = fam.env(fam.nominal)
+    with ctx.reporter.bar(
+        f"behavior: {cfg.algo} on {task_label(fam, fam.nominal)}", cfg.timesteps
+    ) as bar:
+        policy = train_behavior(env, cfg, callback=_BarCallback(bar))
+    policy.save(w.file("policy.pt"))
+    returns = episode_returns(
+        fam, fam.nominal, _act_numpy(policy), cfg.eval_episodes, _seed(cfg.seed, 1)
+    )
+    w.metrics = {"return_mean": float(returns.mean()), "return_std": float(returns.std())}
+
+
+def load_behavior(ctx: StageContext) -> tuple[BehaviorPolicy, dict]:
+    art = ctx.upstream("behavior")
+    fam = ctx.family
+    policy = BehaviorPolicy.load(art.file("policy.pt"), fam.env(fam.nominal), ctx.spec.behavior)
+    return policy, art.metrics
+
+
+# ----- collect ----------------------------------------------------------------------------
+def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
+    cfg, fam = ctx.spec.collect, ctx.family
+    policy, behavior_metrics = load_behavior(ctx)
+    eps = epsilon_of(cfg.quality)
+    provenance = {
+        "family": fam.name,
+        "quality": cfg.quality,
+        "epsilon": eps,
+        "seed": cfg.seed,
+        "behavior": {
+            "key": ctx.keys["behavior"].key,
+            "algo": ctx.spec.behavior.algo,
+            "return_mean": behavior_metrics.get("return_mean"),
+        },
+        "schema_version": SCHEMA_VERSION,
+        "versions": {lib: version(lib) for lib in ("pldmm-offline", "gymnasium", "torch")},
+    }
+    tasks, next_episode = [], 0
+    all_tasks = task_ids(fam)
+    with ctx.reporter.bar(
+        f"collect: {cfg.quality} in {len(all_tasks)} tasks", len(all_tasks)
+    ) as bar:
+        for i, (task_id, split, params) in enumerate(all_tasks):
+            n = cfg.train_trajectories if split == "train" else cfg.test_trajectories
+            data = collect_task(fam, params, policy, n, eps, _seed(cfg.seed, i), next_episode)
+            next_episode += n
+            meta = {**provenance, "task_id": task_id, "split": split, "params": params}
+            write_task(w.path, task_id, vars(data), meta)
+            returns = np.bincount(np.unique(data.episode, return_inverse=True)[1], data.reward)
+            tasks.append(
+                {
+                    "task_id": task_id,
+                    "split": split,
+                    "params": params,
+                    "in_range": fam.in_range(params),
+                    "episodes": n,
+                    "transitions": len(data),
+                    "return_mean": float(returns.mean()),
+                }
+            )
+            w.row_counts[task_id] = len(data)
+            bar.advance()
+    w.file("tasks.json").write_text(
+        json.dumps({"provenance": provenance, "tasks": tasks}, indent=2)
+    )
+    w.metrics = {
+        t["task_id"]: {"return_mean": t["return_mean"], "transitions": t["transitions"]}
+        for t in tasks
+    }
+
+
+def load_split(ctx: StageContext, split: str) -> list[tuple[dict, Transitions]]:
+    """``(task entry, validated Transitions)`` of every task of ``split`` in the dataset."""
+    art = ctx.upstream("collect")
+    tasks = json.loads(art.file("tasks.json").read_text())["tasks"]
+    out = []
+    for t in tasks:
+        if t["split"] == split:
+            cols, _ = read_task(art.path, t["task_id"])
+            out.append((t, Transitions(**cols).validate()))
+    return out
+
+
+def action_dim(space: gym.Space) -> int:
+    return int(space.n) if isinstance(space, gym.spaces.Discrete) else int(np.prod(space.shape))
+
+
+# ----- train ------------------------------------------------------------------------------
+def stage_train(ctx: StageContext, w: ArtifactWriter) -> None:
+    fam, spec = ctx.family, ctx.spec
+    data = Transitions.concat([d for _, d in load_split(ctx, "train")])
+    space = fam.env(fam.nominal).action_space
+    model = build_model(data, action_dim(space), spec.model)
+    trainer = Trainer(model, data, spec.train, device=spec.device)
+    ckpt = ctx.lake.work_dir(ctx.keys["train"].kind, ctx.keys["train"].key) / "checkpoint.pt"
+    if ckpt.is_file():
+        trainer.load_state_dict(torch.load(ckpt, weights_only=True, map_location=spec.device))
+        ctx.reporter.log(f"train: resuming from checkpoint at step {trainer.step}")
+
+    def save_checkpoint(t: Trainer) -> None:
+        tmp = ckpt.with_suffix(".tmp")
+        torch.save(t.state_dict(), tmp)
+        os.replace(tmp, ckpt)  # a kill mid-save leaves the previous checkpoint intact
+
+    start, t0 = trainer.step, time.perf_counter()
+    with ctx.reporter.bar("train: meta-model", spec.train.steps) as bar:
+        bar.update(trainer.step)
+        history = trainer.run(on_checkpoint=save_checkpoint, on_progress=lambda s, _: bar.update(s))
+    elapsed = time.perf_counter() - t0
+    torch.save(model.to("cpu").state_dict(), w.file("model.pt"))
+    w.file("model.json").write_text(
+        json.dumps(
+            {
+                "obs_dim": data.obs_dim,
+                "action_dim": action_dim(space),
+                "discrete": data.discrete,
+                "config": spec.model.to_dict(),
+            },
+            indent=2,
+        )
+    )
+    w.file("history.json").write_text(json.dumps(history))
+    w.row_counts["train_transitions"] = len(data)
+    w.metrics = {
+        "final": history[-1] if history else {},
+        "steps_per_s": (trainer.step - start) / elapsed if elapsed > 0 else None,
+    }
+
+
+def load_model(ctx: StageContext) -> MetaModel:
+    art = ctx.upstream("train")
+    info = json.loads(art.file("model.json").read_text())
+    model = MetaModel(
+        info["obs_dim"], info["action_dim"], info["discrete"], MetaModelConfig(**info["config"])
+    )
+    model.load_state_dict(torch.load(art.file("model.pt"), weights_only=True, map_location="cpu"))
+    return model.eval()
+
+
+# ----- adapt ------------------------------------------------------------------------------
+def stage_adapt(ctx: StageContext, w: ArtifactWriter) -> None:
+    model = load_model(ctx)
+    latents = {}
+    for i, (task, data) in enumerate(load_split(ctx, "test")):
+        pm = adapt(model, data, np.random.default_rng(_seed(ctx.spec.adapt.seed, i)))
+        latents[task["task_id"]] = {"z": pm.z, "initial_states": pm.initial_states}
+    torch.save(latents, w.file("latents.pt"))
+    w.metrics = {tid: {"members": int(v["z"].shape[0])} for tid, v in latents.items()}
+
+
+def load_personalized(ctx: StageContext) -> dict[str, PersonalizedModel]:
+    model = load_model(ctx)
+    latents = torch.load(ctx.upstream("adapt").file("latents.pt"), weights_only=True)
+    return {
+        tid: PersonalizedModel(model, v["z"], v["initial_states"]) for tid, v in latents.items()
+    }
+
+
+# ----- evaluate ---------------------------------------------------------------------------
+def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
+    cfg, fam = ctx.spec.evaluate, ctx.family
+    space = fam.env(fam.nominal).action_space
+    if not isinstance(space, gym.spaces.Discrete):
+        raise PipelineError(
+            f"family {fam.name!r} has continuous actions; CEM planning is not implemented yet "
+            "(only random shooting for discrete actions)"
+        )
+    models = load_personalized(ctx)
+    tasks = {tid: params for tid, split, params in task_ids(fam) if split == "test"}
+    results = []
+    with ctx.reporter.bar(f"evaluate: {len(tasks)} test tasks", len(tasks)) as bar:
+        for i, (tid, params) in enumerate(tasks.items()):
+            pm = models[tid]
+            pe = prediction_error(fam, params, pm, cfg.prediction_repeats, _seed(cfg.seed, i, 0))
+            planner = RandomShootingMPC(
+                pm,
+                fam,
+                int(space.n),
+                RandomShootingConfig(cfg.candidates, cfg.horizon),
+                torch.Generator().manual_seed(_seed(cfg.seed, i, 1)),
+            )
+            ret, per_repeat = mpc_return(
+                fam, params, planner.act, cfg.mpc_episodes, cfg.mpc_repeats, _seed(cfg.seed, i, 2)
+            )
+            results.append(
+                {
+                    "task_id": tid,
+                    "params": params,
+                    "param": float(params[fam.params[0]]),
+                    "in_range": fam.in_range(params),
+                    "prediction_error": Summary.of(pe.accumulated).to_dict(),
+                    "prediction_error_per_step": Summary.of(pe.per_step).to_dict(),
+                    "mpc_return": ret.to_dict(),
+                    "mpc_returns": per_repeat.tolist(),
+                }
+            )
+            bar.advance()
+    w.file("results.json").write_text(json.dumps(results, indent=2))
+    w.metrics = {"results": results}
+
+
+STAGE_FUNCTIONS: dict[str, Callable[[StageContext, ArtifactWriter], None]] = {
+    "behavior": stage_behavior,
+    "collect": stage_collect,
+    "train": stage_train,
+    "adapt": stage_adapt,
+    "evaluate": stage_evaluate,
+}
+assert tuple(STAGE_FUNCTIONS) == STAGES
+
+
+def check_stage(name: str) -> str:
+    if name not in STAGE_FUNCTIONS:
+        raise PipelineError(f"unknown stage {name!r} (stages: {', '.join(STAGES)})")
+    return name
+
+
+def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcome:
+    """Run ``stage`` unless its artifact is cached (or ``force``); commit it atomically."""
+    k = ctx.keys[check_stage(stage)]
+    if ctx.lake.exists(k.kind, k.key) and not force:
+        return StageOutcome(stage, k.key, True, 0.0)
+    for up in k.inputs["upstream"]:
+        ctx.upstream(up)  # fail early and clearly, before any work
+    t0 = time.perf_counter()
+    with ctx.lake.commit(k.kind, k.key, k.inputs, replace=force) as writer:
+        STAGE_FUNCTIONS[stage](ctx, writer)
+    return StageOutcome(stage, k.key, False, time.perf_counter() - t0)
+
+
+def make_context(lake: Lake, spec: PipelineSpec, reporter: Reporter) -> StageContext:
+    return StageContext(lake, spec, plan(spec), reporter)

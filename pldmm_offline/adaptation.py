@@ -1,0 +1,144 @@
+"""Adaptation phase (paper §4.2, Algorithm 2): K personalized models from K test trajectories.
+
+One context of L steps from each of the K test trajectories gives K latents Z_test, held fixed.
+:class:`PersonalizedModel` steps all K members in one batched call; :class:`PersonalizedEnv`
+wraps it as a gymnasium env that resets to first states of the test trajectories (§4.3).
+
+How the ensemble combines in the env: the next state is the **mean of the K members' mean
+predictions**. The K latents are K noisy estimates of one task, so averaging their predictions
+reduces the variance of the task estimate, and a deterministic step keeps PPO's returns free of
+model-sampling noise. ``member="sample"`` instead follows one random member per step (PETS'
+TS-1), which exposes the policy to the ensemble's disagreement. The planners do not use the env:
+they roll out each member separately and average returns (§4.3's equation for r^(i)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .data import Transitions
+from .families import TaskFamily
+from .model import MetaModel
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """Adaptation settings (Algorithm 2). K is the number of test trajectories collected."""
+
+    member: Literal["mean", "sample"] = "mean"  # how the personalized env combines members
+    seed: int = 0  # draws the context positions
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class PersonalizedModel:
+    """The meta-model with K fixed latents.
+
+    Attributes:
+        model: the trained meta-model (eval mode).
+        z: (K, Z) fixed latents, one per test trajectory.
+        initial_states: (K, S) first states of the test trajectories.
+    """
+
+    model: MetaModel
+    z: torch.Tensor
+    initial_states: torch.Tensor
+
+    @property
+    def num_members(self) -> int:
+        return int(self.z.shape[0])
+
+    @torch.no_grad()
+    def members_step(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Next-state means of every member: obs (..., K, S), action (..., K[, A]) -> (..., K, S).
+
+        Member k of the K axis is driven by latent z[k].
+        """
+        z = self.z.expand(*obs.shape[:-1], self.z.shape[-1])
+        return self.model.next_obs(z, obs, action)
+
+    @torch.no_grad()
+    def step(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Mean over members: obs (B, S), action (B[, A]) -> next obs (B, S)."""
+        k = self.num_members
+        obs_k = obs[:, None].expand(-1, k, -1)
+        action_k = action[:, None].expand(-1, k, *action.shape[1:])
+        return self.members_step(obs_k, action_k).mean(dim=1)
+
+
+@torch.no_grad()
+def adapt(model: MetaModel, test_data: Transitions, rng: np.random.Generator) -> PersonalizedModel:
+    """Algorithm 2: one L-step context from each trajectory of ``test_data`` -> K fixed latents.
+
+    The context's position in its trajectory is drawn uniformly (§4.1: "fixed or randomly
+    selected").
+    """
+    model.eval()
+    starts, lengths = test_data.episode_bounds()
+    L = model.cfg.context_length
+    first = rng.integers(0, np.maximum(lengths - L, 0) + 1)
+    rows = starts[:, None] + np.minimum(first[:, None] + np.arange(L), lengths[:, None] - 1)
+    cols = {k: torch.as_tensor(getattr(test_data, k)) for k in ("obs", "action", "next_obs")}
+    z = model.encode(cols["obs"][rows], cols["action"][rows], cols["next_obs"][rows])  # (K, Z)
+    return PersonalizedModel(model, z, cols["obs"][starts].clone())
+
+
+class PersonalizedEnv(gym.Env):
+    """A gymnasium env over a :class:`PersonalizedModel` with the family's known reward and
+    termination functions (paper §4.3, "we encapsulate the model into a gym format").
+
+    ``reset`` starts from one of the test trajectories' first states, chosen uniformly. The
+    spaces are the real env's; predictions are not clipped to the observation bounds.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        personalized: PersonalizedModel,
+        family: TaskFamily,
+        observation_space: gym.spaces.Box,
+        action_space: gym.Space,
+        member: Literal["mean", "sample"] = "mean",
+        max_episode_steps: int | None = None,
+    ) -> None:
+        self.pm = personalized
+        self.family = family
+        self.observation_space = observation_space
+        self.action_space = action_space
+        self.member = member
+        self.max_episode_steps = max_episode_steps or family.max_episode_steps
+        self._state: torch.Tensor | None = None
+        self._t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        i = int(self.np_random.integers(self.pm.initial_states.shape[0]))
+        self._state = self.pm.initial_states[i].clone()
+        self._t = 0
+        return self._state.numpy().astype(np.float32), {"start_index": i}
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        discrete = isinstance(self.action_space, gym.spaces.Discrete)
+        a = torch.as_tensor(np.asarray(action), dtype=torch.int64 if discrete else torch.float32)
+        obs = self._state[None]
+        if self.member == "mean":
+            nxt = self.pm.step(obs, a[None])[0]
+        else:
+            k = int(self.np_random.integers(self.pm.num_members))
+            nxt = self.pm.model.next_obs(self.pm.z[k : k + 1], obs, a[None]).detach()[0]
+        reward = float(self.family.reward_fn(obs, a[None], nxt[None])[0])
+        terminated = bool(self.family.termination_fn(obs, a[None], nxt[None])[0])
+        self._t += 1
+        truncated = self._t >= self.max_episode_steps
+        self._state = nxt
+        return nxt.numpy().astype(np.float32), reward, terminated, truncated, {}

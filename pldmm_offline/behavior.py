@@ -1,0 +1,86 @@
+"""Behavior policies (paper Appendix B.1.5): an SB3 agent trained online on the nominal task.
+
+The paper uses DQN for the discrete families. A trained policy is kept as its policy network's
+weights plus the hyperparameters that rebuild it, loaded with ``torch.load(weights_only=True)``,
+so loading never unpickles anything (SB3's own ``.zip`` format cloudpickles parts of its data).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import DQN, PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"dqn": DQN, "ppo": PPO, "sac": SAC}
+
+# RL-Zoo's tuned DQN settings for CartPole-v1.
+DQN_CARTPOLE = {
+    "learning_rate": 2.3e-3,
+    "batch_size": 64,
+    "buffer_size": 100_000,
+    "learning_starts": 1000,
+    "gamma": 0.99,
+    "target_update_interval": 10,
+    "train_freq": 256,
+    "gradient_steps": 128,
+    "exploration_fraction": 0.16,
+    "exploration_final_eps": 0.04,
+    "policy_kwargs": {"net_arch": [256, 256]},
+}
+
+
+@dataclass(frozen=True)
+class BehaviorConfig:
+    """How the behavior policy is trained (B.1.5)."""
+
+    algo: str = "dqn"  # dqn | ppo | sac; DQN for the discrete families as in the paper
+    timesteps: int = 50_000  # environment steps of online training
+    eval_episodes: int = 20  # episodes used to measure the return it reached
+    hyperparams: dict = field(default_factory=lambda: dict(DQN_CARTPOLE))
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class BehaviorPolicy:
+    """A trained SB3 agent used as a batched, deterministic policy."""
+
+    def __init__(self, agent: BaseAlgorithm) -> None:
+        self.agent = agent
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """obs (B, S) -> actions (B,) or (B, A)."""
+        actions, _ = self.agent.predict(obs, deterministic=True)
+        return actions
+
+    def save(self, path: Path) -> None:
+        torch.save(self.agent.policy.state_dict(), path)
+
+    @staticmethod
+    def load(path: Path, env: gym.Env, cfg: BehaviorConfig) -> BehaviorPolicy:
+        agent = _make_agent(env, cfg)
+        agent.policy.load_state_dict(torch.load(path, weights_only=True, map_location="cpu"))
+        return BehaviorPolicy(agent)
+
+
+def _make_agent(env: gym.Env, cfg: BehaviorConfig) -> BaseAlgorithm:
+    try:
+        cls = ALGORITHMS[cfg.algo]
+    except KeyError:
+        raise ValueError(
+            f"unknown behavior algo {cfg.algo!r} (known: {sorted(ALGORITHMS)})"
+        ) from None
+    return cls("MlpPolicy", env, seed=cfg.seed, verbose=0, device="cpu", **cfg.hyperparams)
+
+
+def train_behavior(env: gym.Env, cfg: BehaviorConfig, callback=None) -> BehaviorPolicy:
+    """Train ``cfg.algo`` on ``env`` for ``cfg.timesteps`` steps."""
+    agent = _make_agent(env, cfg)
+    agent.learn(total_timesteps=cfg.timesteps, callback=callback, progress_bar=False)
+    return BehaviorPolicy(agent)

@@ -1,0 +1,87 @@
+"""ε-mixed offline data (paper Appendix B.1.5).
+
+In every task, each action is uniformly random with probability ε and the behavior policy's
+otherwise. Data qualities: pure (ε = 0), eps20 (0.2), eps40 (0.4), random (1.0), named as in
+the paper's tables (``../shared/paper/README.md`` notes the paper's own ambiguity about ε).
+
+All trajectories of a task run as parallel envs with one batched policy call per step.
+Collection is deterministic for a seed: env resets, random-action coins and random actions
+come from generators derived from it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .data import EpisodeBuilder, Transitions
+from .families import Params, TaskFamily
+
+QUALITIES: dict[str, float] = {"pure": 0.0, "eps20": 0.2, "eps40": 0.4, "random": 1.0}
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What the collect stage gathers (B.1.5)."""
+
+    quality: str = "eps20"  # pure | eps20 | eps40 | random
+    train_trajectories: int = 100  # per training task; B.1.5
+    test_trajectories: int = 5  # per test task, used for adaptation (K); B.1.5
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def epsilon_of(quality: str) -> float:
+    try:
+        return QUALITIES[quality]
+    except KeyError:
+        raise ValueError(f"unknown data quality {quality!r} (known: {sorted(QUALITIES)})") from None
+
+
+def collect_task(
+    family: TaskFamily,
+    task: Params,
+    policy: Callable[[np.ndarray], np.ndarray],
+    trajectories: int,
+    epsilon: float,
+    seed: int,
+    first_episode_id: int = 0,
+) -> Transitions:
+    """``trajectories`` ε-mixed episodes in ``task``; episode ids start at ``first_episode_id``."""
+    ss = np.random.SeedSequence(seed)
+    reset_seeds = ss.spawn(1)[0].generate_state(trajectories)
+    rng = np.random.default_rng(ss.spawn(2)[1])
+    envs = [family.env(task) for _ in range(trajectories)]
+    space = envs[0].action_space
+    discrete = hasattr(space, "n")
+    obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(envs, reset_seeds)]).astype(np.float32)
+    steps = np.zeros(trajectories, np.int32)
+    active = np.ones(trajectories, bool)
+    out = EpisodeBuilder()
+    while active.any():
+        idx = np.flatnonzero(active)
+        actions = np.asarray(policy(obs[idx]))
+        coin = rng.random(len(idx)) < epsilon
+        if discrete:
+            random_actions = rng.integers(0, space.n, size=len(idx))
+        else:
+            random_actions = rng.uniform(space.low, space.high, size=(len(idx), *space.shape))
+        actions = np.where(coin.reshape(-1, *([1] * (actions.ndim - 1))), random_actions, actions)
+        nxt = np.empty((len(idx), obs.shape[1]), np.float32)
+        rew = np.empty(len(idx), np.float32)
+        term = np.empty(len(idx), bool)
+        trunc = np.empty(len(idx), bool)
+        for j, i in enumerate(idx):
+            o, r, te, tr, _ = envs[i].step(actions[j].item() if discrete else actions[j])
+            nxt[j], rew[j], term[j], trunc[j] = o, r, te, tr
+        out.add(first_episode_id + idx, steps[idx], obs[idx], actions, nxt, rew, term, trunc)
+        obs[idx] = nxt
+        steps[idx] += 1
+        active[idx] = ~(term | trunc)
+    for e in envs:
+        e.close()
+    return out.build(discrete)

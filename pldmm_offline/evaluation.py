@@ -1,0 +1,152 @@
+"""Evaluation protocols of the paper: prediction error (§5.3) and MPC return (§5.4).
+
+Both run many real episodes at once: the real envs are stepped one by one (gymnasium envs are
+Python objects), while every model call is one batched tensor program over all episodes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from .adaptation import PersonalizedModel
+from .families import Params, TaskFamily
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Budgets of the two protocols; defaults are the paper's (§5.3, §5.4)."""
+
+    prediction_repeats: int = 200  # §5.3: episodes per test task
+    mpc_episodes: int = 20  # §5.4: episodes per repeat
+    mpc_repeats: int = 5  # §5.4
+    candidates: int = 200  # MPC candidates C (§4.3)
+    horizon: int = 30  # MPC horizon h (§4.3)
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Summary:
+    mean: float
+    std: float
+
+    @staticmethod
+    def of(values: np.ndarray) -> Summary:
+        v = np.asarray(values, dtype=np.float64)
+        return Summary(float(v.mean()), float(v.std()))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class PredictionError:
+    """Per-episode errors of the §5.3 protocol (one entry per repeat).
+
+    ``accumulated``: sum over the episode of the per-step MSE (what §5.3 describes);
+    ``per_step``: the same divided by the episode length.
+    """
+
+    accumulated: np.ndarray  # (repeats,)
+    per_step: np.ndarray  # (repeats,)
+    lengths: np.ndarray  # (repeats,)
+
+
+def _reset_all(envs, seeds) -> np.ndarray:
+    return np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]).astype(np.float32)
+
+
+@torch.no_grad()
+def prediction_error(
+    family: TaskFamily,
+    task: Params,
+    personalized: PersonalizedModel,
+    repeats: int,
+    seed: int,
+) -> PredictionError:
+    """§5.3: the personalized model and the real env rolled out side by side.
+
+    Both start from the env's reset state and receive the same uniformly random actions; the
+    model is rolled out open-loop on its own predictions (member mean, see
+    :class:`~pldmm_offline.adaptation.PersonalizedModel`). The per-step MSE over state
+    dimensions between predicted and true next state is accumulated until the real episode
+    terminates or is truncated.
+    """
+    envs = [family.env(task) for _ in range(repeats)]
+    seeds = np.random.SeedSequence(seed).generate_state(repeats)
+    for i, env in enumerate(envs):
+        env.action_space.seed(int(seeds[i]))
+    true = _reset_all(envs, seeds)
+    pred = torch.as_tensor(true)
+    active = np.ones(repeats, bool)
+    acc = np.zeros(repeats)
+    lengths = np.zeros(repeats, np.int64)
+    discrete = hasattr(envs[0].action_space, "n")
+    while active.any():
+        idx = np.flatnonzero(active)
+        actions = np.stack([envs[i].action_space.sample() for i in idx])
+        a = torch.as_tensor(actions, dtype=torch.int64 if discrete else torch.float32)
+        pred_next = personalized.step(pred[idx], a)
+        for j, i in enumerate(idx):
+            obs, _, terminated, truncated, _ = envs[i].step(actions[j])
+            acc[i] += float(((pred_next[j].numpy() - obs) ** 2).mean())
+            lengths[i] += 1
+            if terminated or truncated:
+                active[i] = False
+        pred[idx] = pred_next
+    for env in envs:
+        env.close()
+    return PredictionError(acc, acc / np.maximum(lengths, 1), lengths)
+
+
+def episode_returns(
+    family: TaskFamily,
+    task: Params,
+    act: Callable[[torch.Tensor], torch.Tensor],
+    episodes: int,
+    seed: int,
+) -> np.ndarray:
+    """Returns of ``episodes`` real episodes run in parallel under the batched policy ``act``.
+
+    ``act`` maps observations (E, S) of the still-running episodes to actions (E[, A]).
+    """
+    envs = [family.env(task) for _ in range(episodes)]
+    obs = _reset_all(envs, np.random.SeedSequence(seed).generate_state(episodes))
+    active = np.ones(episodes, bool)
+    returns = np.zeros(episodes)
+    while active.any():
+        idx = np.flatnonzero(active)
+        actions = act(torch.as_tensor(obs[idx])).numpy()
+        for j, i in enumerate(idx):
+            o, r, terminated, truncated, _ = envs[i].step(actions[j])
+            obs[i] = o
+            returns[i] += r
+            if terminated or truncated:
+                active[i] = False
+    for env in envs:
+        env.close()
+    return returns
+
+
+def mpc_return(
+    family: TaskFamily,
+    task: Params,
+    act: Callable[[torch.Tensor], torch.Tensor],
+    episodes: int,
+    repeats: int,
+    seed: int,
+) -> tuple[Summary, np.ndarray]:
+    """§5.4: the average return over ``episodes`` episodes, repeated ``repeats`` times.
+
+    All ``episodes × repeats`` episodes run in parallel. Returns the mean and std over repeats of
+    the per-repeat average, and the raw returns (repeats, episodes).
+    """
+    returns = episode_returns(family, task, act, episodes * repeats, seed)
+    per_repeat = returns.reshape(repeats, episodes)
+    return Summary.of(per_repeat.mean(axis=1)), per_repeat

@@ -1,0 +1,117 @@
+"""The task-family seam: a hidden-parameter MDP (HiP-MDP) the rest of the framework runs on.
+
+A *family* is a set of MDPs that share state and action spaces and differ in a few hidden
+parameters (paper §3, "HiP-MDP"). The framework needs five things from one, and nothing else:
+
+* its named parameters and the training and test tasks (paper Table 5),
+* a gymnasium env for given parameter values,
+* batched torch reward and termination functions, used when rolling out a learned model
+  (the paper assumes both are known, §5.1 and Appendix B.1),
+* the episode horizon, and
+* whether the parameters move the transition or the reward.
+
+Families are values, not subclasses: :class:`TaskFamily` is a frozen dataclass whose callables
+are supplied by the module that defines the family. A user adds a family by building one and
+calling :func:`register_family`; nothing in this package needs to change.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import gymnasium as gym
+import torch
+
+Params = Mapping[str, float]
+RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+"""``reward_fn(obs (B, S), action (B, A) or (B,), next_obs (B, S)) -> reward (B,)``."""
+TerminationFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+"""``termination_fn(obs (B, S), action, next_obs (B, S)) -> terminated (B,) bool``."""
+
+
+class UnknownFamilyError(KeyError):
+    """Raised for a family name that is not registered."""
+
+    def __str__(self) -> str:  # KeyError quotes its argument; we want a readable line
+        return str(self.args[0])
+
+
+@dataclass(frozen=True)
+class TaskFamily:
+    """One HiP-MDP family with its train/test split.
+
+    Attributes:
+        name: registry name, the paper's setting code where there is one (``cartpole_force``).
+        params: names of the hidden parameters, e.g. ``("force",)``.
+        train_tasks: parameter values of the training tasks (paper Table 5).
+        test_tasks: parameter values of the unseen test tasks (paper Table 5).
+        train_range: inclusive ``(low, high)`` per parameter; a test task is "in range" when
+            every parameter lies inside it.
+        make_env: builds a gymnasium env (with its time limit) for given parameter values.
+        reward_fn: batched reward of a transition, agreeing with the env.
+        termination_fn: batched termination of a transition, agreeing with the env.
+        max_episode_steps: the episode horizon used for collection and evaluation.
+        nominal: parameter values of the unmodified task that the behavior policy is trained on.
+        varies: ``"transition"`` or ``"reward"``: what the parameters change.
+        gym_id: the id under which :func:`register_family` registers ``make_env`` with gymnasium.
+    """
+
+    name: str
+    params: tuple[str, ...]
+    train_tasks: tuple[Params, ...]
+    test_tasks: tuple[Params, ...]
+    train_range: Mapping[str, tuple[float, float]]
+    make_env: Callable[..., gym.Env]
+    reward_fn: RewardFn
+    termination_fn: TerminationFn
+    max_episode_steps: int
+    nominal: Params
+    varies: Literal["transition", "reward"] = "transition"
+    gym_id: str | None = None
+    description: str = ""
+    extra: Mapping[str, object] = field(default_factory=dict)
+
+    def in_range(self, task: Params) -> bool:
+        """True when every parameter of ``task`` lies in the training range."""
+        return all(lo <= float(task[p]) <= hi for p, (lo, hi) in self.train_range.items())
+
+    def env(self, task: Params) -> gym.Env:
+        """A gymnasium env for ``task`` (a mapping of every parameter to its value)."""
+        missing = [p for p in self.params if p not in task]
+        if missing:
+            raise ValueError(f"family {self.name!r}: task {dict(task)} lacks parameters {missing}")
+        return self.make_env(**{p: float(task[p]) for p in self.params})
+
+
+_REGISTRY: dict[str, TaskFamily] = {}
+
+
+def register_family(family: TaskFamily, *, replace: bool = False) -> TaskFamily:
+    """Add ``family`` to the registry (and, if it has a ``gym_id``, to gymnasium's)."""
+    if family.name in _REGISTRY and not replace:
+        raise ValueError(f"a family named {family.name!r} is already registered")
+    _REGISTRY[family.name] = family
+    if family.gym_id is not None and (replace or family.gym_id not in gym.registry):
+        gym.register(id=family.gym_id, entry_point=family.make_env)
+    return family
+
+
+def get_family(name: str) -> TaskFamily:
+    """The registered family called ``name``; :class:`UnknownFamilyError` names the known ones."""
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        known = ", ".join(sorted(_REGISTRY)) or "none"
+        raise UnknownFamilyError(f"unknown family {name!r} (known: {known})") from None
+
+
+def list_families() -> Sequence[TaskFamily]:
+    """All registered families, sorted by name."""
+    return [_REGISTRY[k] for k in sorted(_REGISTRY)]
+
+
+def task_label(family: TaskFamily, task: Params) -> str:
+    """A short human-readable label such as ``force=7.5``."""
+    return ",".join(f"{p}={float(task[p]):g}" for p in family.params)

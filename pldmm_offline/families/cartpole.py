@@ -1,0 +1,73 @@
+"""CartPole with a varying push force (paper Appendix B.1.2, Table 5).
+
+The env is gymnasium's own :class:`~gymnasium.envs.classic_control.cartpole.CartPoleEnv` with
+``force_mag`` set, so at force 10 it *is* CartPole-v1's transition function. The episode limit
+is 200 steps as in the paper (B.1.2, "maximum of 200 steps"), not CartPole-v1's 500.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import torch
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from gymnasium.wrappers import TimeLimit
+
+from .base import TaskFamily, register_family
+
+MAX_EPISODE_STEPS = 200  # paper B.1.2
+X_THRESHOLD = 2.4  # gymnasium CartPoleEnv.x_threshold
+THETA_THRESHOLD = 12 * 2 * math.pi / 360  # gymnasium CartPoleEnv.theta_threshold_radians
+
+
+def make_cartpole(
+    force: float = 10.0,
+    length: float = 0.5,
+    max_episode_steps: int = MAX_EPISODE_STEPS,
+    render_mode: str | None = None,
+) -> gym.Env:
+    """CartPole-v1 dynamics with push force ``force`` and half pole length ``length``."""
+    env = CartPoleEnv(render_mode=render_mode)
+    env.force_mag = float(force)
+    env.length = float(length)
+    env.polemass_length = env.masspole * env.length
+    return TimeLimit(env, max_episode_steps=max_episode_steps)
+
+
+def cartpole_reward(
+    obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor
+) -> torch.Tensor:
+    """CartPole-v1's reward: 1 for every step, the terminating one included. Shape (B,)."""
+    return torch.ones(next_obs.shape[:-1], dtype=next_obs.dtype, device=next_obs.device)
+
+
+def cartpole_termination(
+    obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor
+) -> torch.Tensor:
+    """Terminated when |x| > 2.4 or |theta| > 12 degrees after the step. Shape (B,) bool."""
+    x, theta = next_obs[..., 0], next_obs[..., 2]
+    return (x.abs() > X_THRESHOLD) | (theta.abs() > THETA_THRESHOLD)
+
+
+def _force_env(force: float = 10.0, **kwargs) -> gym.Env:
+    return make_cartpole(force=force, **kwargs)
+
+
+CARTPOLE_FORCE = register_family(
+    TaskFamily(
+        name="cartpole_force",
+        params=("force",),
+        train_tasks=tuple({"force": f} for f in (5.0, 7.5, 10.0, 12.5, 15.0)),
+        test_tasks=tuple({"force": f} for f in (3.0, 7.0, 10.0, 13.0, 18.0)),
+        train_range={"force": (5.0, 15.0)},
+        make_env=_force_env,
+        reward_fn=cartpole_reward,
+        termination_fn=cartpole_termination,
+        max_episode_steps=MAX_EPISODE_STEPS,
+        nominal={"force": 10.0},
+        varies="transition",
+        gym_id="pldmm/CartPoleForce-v0",
+        description="CartPole, push force varies (paper B.1.2, Table 5)",
+    )
+)

@@ -1,0 +1,254 @@
+"""The PLDMM meta-model: context encoder E_d, Gaussian decoder D_d and reward model f_mu (§4.1).
+
+Design choices the paper leaves open, stated once here:
+
+* **Inputs are normalized** with statistics of the training data (stored in the model), and
+  discrete actions are one-hot encoded.
+* **The decoder predicts the state change** ``s' - s`` (normalized), the usual parameterization
+  of model-based RL (PETS, CaDM); :meth:`MetaModel.next_obs` maps it back to raw states.
+* **A context point** is ``(s, a, s' - s)`` in normalized units; the encoder is a set function
+  (no positional encoding, paper §4.1), so the order of the L points does not matter.
+* **Log standard deviations** are soft-bounded as in PETS so that the NLL cannot run away.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass(frozen=True)
+class MetaModelConfig:
+    """Architecture and loss weights; defaults are the paper's CartPole column of Table 7."""
+
+    latent_dim: int = 20  # size of Z; Table 7 (64 for HalfCheetah/SlimHumanoid)
+    context_length: int = 5  # L, points per context; Table 7
+    num_contexts: int = 5  # N, contexts per trajectory in training; Table 7
+    beta: float = 0.4  # weight of L_meta in Eq. 2; Table 7
+    decoder_width: int = 200  # Table 7
+    decoder_depth: int = 2  # hidden layers of decoder and reward model; Table 7
+    encoder_width: int = 64  # transformer d_model; Table 7
+    encoder_heads: int = 1  # Table 7
+    encoder_layers: int = 2  # not given in the paper
+    encoder_ff_width: int = 128  # transformer feed-forward width; not given in the paper
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class Normalizer(nn.Module):
+    """Per-dimension affine normalization whose statistics travel in the state dict."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def fit(self, x: np.ndarray) -> None:
+        x = torch.as_tensor(x, dtype=torch.float32)
+        self.mean.copy_(x.mean(0))
+        self.std.copy_(x.std(0).clamp_min(1e-6))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+    def inverse(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.std + self.mean
+
+
+def mlp(in_dim: int, width: int, depth: int, out_dim: int) -> nn.Sequential:
+    """``depth`` hidden layers of ``width`` units with Swish (SiLU) activations (Table 7)."""
+    layers: list[nn.Module] = []
+    d = in_dim
+    for _ in range(depth):
+        layers += [nn.Linear(d, width), nn.SiLU()]
+        d = width
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+class GaussianMLP(nn.Module):
+    """An MLP that outputs the mean and a soft-bounded log std of a diagonal Gaussian."""
+
+    def __init__(self, in_dim: int, out_dim: int, width: int, depth: int) -> None:
+        super().__init__()
+        self.net = mlp(in_dim, width, depth, 2 * out_dim)
+        self.max_log_std = nn.Parameter(torch.full((out_dim,), 0.5))
+        self.min_log_std = nn.Parameter(torch.full((out_dim,), -10.0))
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(x).chunk(2, dim=-1)
+        log_std = self.max_log_std - F.softplus(self.max_log_std - log_std)
+        log_std = self.min_log_std + F.softplus(log_std - self.min_log_std)
+        return mean, log_std
+
+    def bound_penalty(self) -> torch.Tensor:
+        """PETS' regularizer that keeps the learned log-std bounds tight."""
+        return 0.01 * (self.max_log_std.sum() - self.min_log_std.sum())
+
+
+def gaussian_nll(mean: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean negative log-likelihood of ``target`` under N(mean, exp(log_std)^2), less 0.5 log 2π."""
+    return (0.5 * ((target - mean) * torch.exp(-log_std)) ** 2 + log_std).mean()
+
+
+def ensemble_std(means: torch.Tensor, dim: int) -> torch.Tensor:
+    """Standard deviation across ``dim`` that is exactly 0 (with zero gradient) for equal members.
+
+    ``torch.std`` has a NaN gradient where all members agree; we take the square root only
+    where the variance is positive.
+    """
+    var = means.var(dim=dim, unbiased=False)
+    positive = var > 0
+    return torch.where(positive, var.clamp_min(1e-12).sqrt(), torch.zeros_like(var))
+
+
+class ContextEncoder(nn.Module):
+    """E_d: a set of L context points -> latent Z (§4.1).
+
+    Linear embedding, ``layers`` transformer encoder layers *without positional encoding*, mean
+    pooling over the L points, and a linear map to Z.
+    """
+
+    def __init__(self, point_dim: int, cfg: MetaModelConfig) -> None:
+        super().__init__()
+        self.embed = nn.Linear(point_dim, cfg.encoder_width)
+        layer = nn.TransformerEncoderLayer(
+            d_model=cfg.encoder_width,
+            nhead=cfg.encoder_heads,
+            dim_feedforward=cfg.encoder_ff_width,
+            dropout=0.0,
+            batch_first=True,
+        )
+        self.transformer = nn.TransformerEncoder(
+            layer, num_layers=cfg.encoder_layers, enable_nested_tensor=False
+        )
+        self.to_latent = nn.Linear(cfg.encoder_width, cfg.latent_dim)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """points (..., L, P) -> z (..., Z)."""
+        lead = points.shape[:-2]
+        h = self.embed(points.reshape(-1, *points.shape[-2:]))  # (B, L, W)
+        h = self.transformer(h).mean(dim=1)  # (B, W): pooled, order-invariant
+        return self.to_latent(h).reshape(*lead, -1)
+
+
+class Batch(NamedTuple):
+    """One training batch in the trajectory-major layout of Algorithm 1.
+
+    B trajectories, each with N contexts of L points and T target transitions that share them.
+    Actions are raw: (…,) int64 for discrete spaces, (…, A) float32 for continuous ones.
+    """
+
+    ctx_obs: torch.Tensor  # (B, N, L, S)
+    ctx_action: torch.Tensor  # (B, N, L) or (B, N, L, A)
+    ctx_next_obs: torch.Tensor  # (B, N, L, S)
+    obs: torch.Tensor  # (B, T, S)
+    action: torch.Tensor  # (B, T) or (B, T, A)
+    next_obs: torch.Tensor  # (B, T, S)
+    reward: torch.Tensor  # (B, T)
+
+
+class Losses(NamedTuple):
+    total: torch.Tensor  # L_pred + beta * L_meta + reward NLL (disjoint parameters)
+    pred: torch.Tensor  # L_pred: Gaussian NLL of s' (normalized delta)
+    meta: torch.Tensor  # L_meta: std of the N predicted means (Eq. 2)
+    reward: torch.Tensor  # Gaussian NLL of the reward model
+
+
+class MetaModel(nn.Module):
+    """Encoder, decoder and reward model with their input normalizers.
+
+    Args:
+        obs_dim: S.
+        action_dim: A for continuous actions, the number of actions for discrete ones.
+        discrete: whether actions are integer indices (one-hot encoded inside).
+        cfg: architecture.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, discrete: bool, cfg: MetaModelConfig):
+        super().__init__()
+        self.obs_dim, self.action_dim, self.discrete, self.cfg = obs_dim, action_dim, discrete, cfg
+        self.obs_norm = Normalizer(obs_dim)
+        self.delta_norm = Normalizer(obs_dim)
+        self.action_norm = Normalizer(action_dim)
+        self.reward_norm = Normalizer(1)
+        self.encoder = ContextEncoder(2 * obs_dim + action_dim, cfg)
+        in_dim = cfg.latent_dim + obs_dim + action_dim
+        self.decoder = GaussianMLP(in_dim, obs_dim, cfg.decoder_width, cfg.decoder_depth)
+        self.reward_model = GaussianMLP(
+            obs_dim + action_dim, 1, cfg.decoder_width, cfg.decoder_depth
+        )
+
+    # ----- normalization -------------------------------------------------------------------
+    def fit_normalizers(self, obs, action, next_obs, reward) -> None:
+        """Fit the input/target statistics on training columns (numpy arrays)."""
+        self.obs_norm.fit(obs)
+        self.delta_norm.fit(next_obs - obs)
+        if not self.discrete:
+            self.action_norm.fit(action)
+        self.reward_norm.fit(np.asarray(reward, np.float32)[:, None])
+
+    def action_features(self, action: torch.Tensor) -> torch.Tensor:
+        """Raw actions -> model features: one-hot (discrete) or normalized (continuous)."""
+        if self.discrete:
+            return F.one_hot(action.long(), self.action_dim).to(torch.float32)
+        return self.action_norm(action)
+
+    def context_points(self, obs, action, next_obs) -> torch.Tensor:
+        """(…, S), (…[, A]), (…, S) -> context points (…, 2S + A)."""
+        return torch.cat(
+            [self.obs_norm(obs), self.action_features(action), self.delta_norm(next_obs - obs)],
+            dim=-1,
+        )
+
+    # ----- the three modules ---------------------------------------------------------------
+    def encode(self, ctx_obs, ctx_action, ctx_next_obs) -> torch.Tensor:
+        """Contexts (…, L, ·) -> z (…, Z)."""
+        return self.encoder(self.context_points(ctx_obs, ctx_action, ctx_next_obs))
+
+    def decode(self, z, obs, action) -> tuple[torch.Tensor, torch.Tensor]:
+        """D_d(z, s, a): normalized delta mean and log std, each (…, S)."""
+        x = torch.cat([z, self.obs_norm(obs), self.action_features(action)], dim=-1)
+        return self.decoder(x)
+
+    def next_obs(self, z, obs, action) -> torch.Tensor:
+        """Mean prediction of s' in raw units, (…, S)."""
+        mean, _ = self.decode(z, obs, action)
+        return obs + self.delta_norm.inverse(mean)
+
+    def predict_reward(self, obs, action) -> torch.Tensor:
+        """Mean of the reward model f_mu(s, a) in raw units, (…,)."""
+        x = torch.cat([self.obs_norm(obs), self.action_features(action)], dim=-1)
+        mean, _ = self.reward_model(x)
+        return self.reward_norm.inverse(mean)[..., 0]
+
+    # ----- Eq. 2 ---------------------------------------------------------------------------
+    def loss(self, batch: Batch) -> Losses:
+        """Loss = L_pred + beta * L_meta (Eq. 2), plus the reward model's NLL (Alg. 1, l. 22)."""
+        z = self.encode(batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs)  # (B, N, Z)
+        n = z.shape[1]
+        t = batch.obs.shape[1]
+        # every target transition of a trajectory is predicted once per context: (B, T, N, ·)
+        z_bt = z[:, None].expand(-1, t, -1, -1)
+        obs = batch.obs[:, :, None].expand(-1, -1, n, -1)
+        if self.discrete:
+            action = batch.action[:, :, None].expand(-1, -1, n)
+        else:
+            action = batch.action[:, :, None].expand(-1, -1, n, -1)
+        mean, log_std = self.decode(z_bt, obs, action)  # (B, T, N, S)
+        target = self.delta_norm(batch.next_obs - batch.obs)[:, :, None]  # (B, T, 1, S)
+        l_pred = gaussian_nll(mean, log_std, target) + self.decoder.bound_penalty()
+        l_meta = ensemble_std(mean, dim=2).mean()  # std over the N contexts
+        # reward model on (s, a), a separate network (§4.1, last paragraph)
+        x = torch.cat([self.obs_norm(batch.obs), self.action_features(batch.action)], dim=-1)
+        r_mean, r_log_std = self.reward_model(x)
+        r_target = self.reward_norm(batch.reward[..., None])
+        l_reward = gaussian_nll(r_mean, r_log_std, r_target) + self.reward_model.bound_penalty()
+        total = l_pred + self.cfg.beta * l_meta + l_reward
+        return Losses(total, l_pred, l_meta, l_reward)

@@ -1,0 +1,167 @@
+"""Training phase (paper §4.1, Algorithm 1): batches of contexts + targets, and the trainer.
+
+Batch layout. Algorithm 1 gives every transition of a trajectory the same N contexts, so a
+batch is *trajectory-major*: ``B = batch_size // transitions_per_trajectory`` trajectories
+(drawn in proportion to their length, so transitions are drawn uniformly overall), each with N
+contexts of L consecutive points and ``transitions_per_trajectory`` target transitions. The
+encoder then runs B·N times per step instead of batch_size·N. Unlike Algorithm 1, which fixes
+each trajectory's N positions once when the buffer is built, we redraw them every batch: the
+same estimator with more context diversity.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from .data import DataError, Transitions
+from .model import Batch, MetaModel, MetaModelConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimization settings; defaults from Table 7."""
+
+    steps: int = 200_000  # gradient steps; Table 7
+    batch_size: int = 256  # target transitions per step; Table 7
+    lr: float = 3e-4  # Adam learning rate; Table 7
+    transitions_per_trajectory: int = 8  # targets sharing one trajectory's N contexts
+    checkpoint_every: int = 1000  # steps between checkpoints
+    grad_clip: float = 10.0  # global grad-norm clip; not in the paper
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ContextSampler:
+    """Draws :class:`Batch` es from :class:`Transitions` by vectorized indexing."""
+
+    def __init__(self, data: Transitions, context_length: int, device: str = "cpu") -> None:
+        if len(data) == 0:
+            raise DataError("cannot train on an empty dataset")
+        self.L = context_length
+        self.starts, self.lengths = data.episode_bounds()
+        self.p = self.lengths / self.lengths.sum()
+        self.discrete = data.discrete
+        self.cols = {
+            name: torch.as_tensor(getattr(data, name), device=device)
+            for name in ("obs", "action", "next_obs", "reward")
+        }
+
+    def context_rows(self, episodes: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Row indices (len(episodes), n, L) of n contexts of L consecutive steps per episode.
+
+        Episodes shorter than L repeat their last step (harmless: the encoder is a set function).
+        """
+        starts, lengths = self.starts[episodes], self.lengths[episodes]
+        first = rng.integers(0, np.maximum(lengths - self.L, 0) + 1, size=(n, len(episodes))).T
+        local = np.minimum(first[..., None] + np.arange(self.L), lengths[:, None, None] - 1)
+        return starts[:, None, None] + local
+
+    def sample(self, num_trajectories: int, n: int, t: int, rng: np.random.Generator) -> Batch:
+        episodes = rng.choice(len(self.starts), size=num_trajectories, p=self.p)
+        ctx = torch.as_tensor(self.context_rows(episodes, n, rng))
+        local = rng.integers(0, self.lengths[episodes][:, None], size=(num_trajectories, t))
+        tgt = torch.as_tensor(self.starts[episodes][:, None] + local)
+        c = self.cols
+        return Batch(
+            ctx_obs=c["obs"][ctx],
+            ctx_action=c["action"][ctx],
+            ctx_next_obs=c["next_obs"][ctx],
+            obs=c["obs"][tgt],
+            action=c["action"][tgt],
+            next_obs=c["next_obs"][tgt],
+            reward=c["reward"][tgt],
+        )
+
+
+def build_model(data: Transitions, action_dim: int, cfg: MetaModelConfig) -> MetaModel:
+    """A fresh :class:`MetaModel` with normalizers fitted on ``data``."""
+    model = MetaModel(data.obs_dim, action_dim, data.discrete, cfg)
+    model.fit_normalizers(data.obs, data.action, data.next_obs, data.reward)
+    return model
+
+
+class Trainer:
+    """Runs Algorithm 1's training loop with resumable state (weights, optimizer, step, RNG).
+
+    A checkpoint is one dict (:meth:`state_dict`), loadable with ``torch.load(weights_only=True)``.
+    """
+
+    def __init__(self, model: MetaModel, data: Transitions, cfg: TrainConfig, device: str = "cpu"):
+        if cfg.batch_size % cfg.transitions_per_trajectory:
+            raise ValueError("batch_size must be a multiple of transitions_per_trajectory")
+        self.model, self.cfg, self.device = model.to(device), cfg, device
+        self.sampler = ContextSampler(data, model.cfg.context_length, device)
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.rng = np.random.default_rng(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.step = 0
+        self.history: list[dict] = []  # one row per logged step
+
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step,
+            "rng": json.dumps(self.rng.bit_generator.state),
+            "history": json.dumps(self.history),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+        self.rng.bit_generator.state = json.loads(state["rng"])
+        self.history = json.loads(state["history"])
+
+    def train_step(self) -> dict:
+        m = self.model.cfg
+        t = self.cfg.transitions_per_trajectory
+        batch = self.sampler.sample(self.cfg.batch_size // t, m.num_contexts, t, self.rng)
+        losses = self.model.loss(batch)
+        if not torch.isfinite(losses.total):
+            raise FloatingPointError(f"non-finite loss at step {self.step}: {losses}")
+        self.optimizer.zero_grad(set_to_none=True)
+        losses.total.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        self.optimizer.step()
+        self.step += 1
+        return {k: float(v.detach()) for k, v in losses._asdict().items()}
+
+    def run(
+        self,
+        on_checkpoint: Callable[[Trainer], None] | None = None,
+        on_progress: Callable[[int, dict], None] | None = None,
+        log_every: int = 100,
+    ) -> list[dict]:
+        """Train until ``cfg.steps``; call ``on_checkpoint`` every ``cfg.checkpoint_every``."""
+        self.model.train()
+        acc: dict[str, float] = {}
+        count = 0
+        while self.step < self.cfg.steps:
+            row = self.train_step()
+            for k, v in row.items():
+                acc[k] = acc.get(k, 0.0) + v
+            count += 1
+            if self.step % log_every == 0 or self.step == self.cfg.steps:
+                self.history.append({"step": self.step, **{k: v / count for k, v in acc.items()}})
+                acc, count = {}, 0
+            if on_progress is not None:
+                on_progress(self.step, row)
+            if on_checkpoint is not None and (
+                self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps
+            ):
+                on_checkpoint(self)
+        self.model.eval()
+        return self.history
+
+
+def final_loss(history: list[dict]) -> float:
+    return history[-1]["total"] if history else math.nan
