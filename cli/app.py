@@ -40,7 +40,6 @@ app = typer.Typer(
 lake_app = typer.Typer(help="Inspect the lake.", no_args_is_help=True)
 app.add_typer(lake_app, name="lake")
 out = Console()
-err = Console(stderr=True)
 
 LakeOpt = Annotated[
     str,
@@ -68,7 +67,7 @@ def guarded(fn):
         try:
             return fn(*args, **kwargs)
         except BAD_INPUT as e:
-            err.print(f"error: {e}", highlight=False, markup=False)
+            typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None
 
     return wrapper

@@ -191,7 +191,7 @@ def stage_train(ctx: StageContext, w: ArtifactWriter) -> None:
     fam, spec = ctx.family, ctx.spec
     data = Transitions.concat([d for _, d in load_split(ctx, "train")])
     space = fam.env(fam.nominal).action_space
-    model = build_model(data, action_dim(space), spec.model)
+    model = build_model(data, action_dim(space), spec.model, seed=spec.train.seed)
     trainer = Trainer(model, data, spec.train, device=spec.device)
     ckpt = ctx.lake.work_dir(ctx.keys["train"].kind, ctx.keys["train"].key) / "checkpoint.pt"
     if ckpt.is_file():

@@ -81,9 +81,13 @@ class ContextSampler:
         )
 
 
-def build_model(data: Transitions, action_dim: int, cfg: MetaModelConfig) -> MetaModel:
-    """A fresh :class:`MetaModel` with normalizers fitted on ``data``."""
-    model = MetaModel(data.obs_dim, action_dim, data.discrete, cfg)
+def build_model(
+    data: Transitions, action_dim: int, cfg: MetaModelConfig, seed: int = 0
+) -> MetaModel:
+    """A fresh :class:`MetaModel`, initialized from ``seed``, with normalizers fitted on ``data``."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        model = MetaModel(data.obs_dim, action_dim, data.discrete, cfg)
     model.fit_normalizers(data.obs, data.action, data.next_obs, data.reward)
     return model
 
@@ -101,7 +105,6 @@ class Trainer:
         self.sampler = ContextSampler(data, model.cfg.context_length, device)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         self.rng = np.random.default_rng(cfg.seed)
-        torch.manual_seed(cfg.seed)
         self.step = 0
         self.history: list[dict] = []  # one row per logged step
 

@@ -1,0 +1,47 @@
+"""Shared fixtures: a tiny CartPole(force) pipeline whose stages take seconds."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+
+from lake.store import Lake
+from pipelines.progress import Reporter
+from pipelines.runner import run_pipeline
+from pipelines.spec import spec_from_dict
+
+TINY = {
+    "pipeline": {"name": "tiny", "family": "cartpole_force", "seed": 0},
+    "behavior": {"timesteps": 300, "eval_episodes": 2},
+    "collect": {"quality": "eps20", "train_trajectories": 4, "test_trajectories": 2},
+    "model": {
+        "latent_dim": 4,
+        "decoder_width": 32,
+        "encoder_width": 16,
+        "encoder_ff_width": 32,
+        "encoder_layers": 1,
+    },
+    "train": {"steps": 20, "batch_size": 32, "checkpoint_every": 10},
+    "evaluate": {
+        "prediction_repeats": 3,
+        "mpc_episodes": 2,
+        "mpc_repeats": 2,
+        "candidates": 8,
+        "horizon": 3,
+    },
+}
+
+
+@pytest.fixture
+def tiny_doc() -> dict:
+    return copy.deepcopy(TINY)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """The tiny pipeline run once into a session-wide lake: (lake, spec, result)."""
+    lake = Lake(tmp_path_factory.mktemp("lake") / "lake")
+    spec = spec_from_dict(copy.deepcopy(TINY))
+    result = run_pipeline(spec, lake, reporter=Reporter(enabled=False))
+    return lake, spec, result

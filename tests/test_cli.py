@@ -1,0 +1,107 @@
+"""The pldmm CLI through Typer's CliRunner: help, a tiny run, and bad input (exit code 2)."""
+
+import json
+import math
+import tomllib
+
+import pytest
+from typer.testing import CliRunner
+
+from cli.app import app
+
+runner = CliRunner()
+
+
+def write_pipeline(path, doc):
+    lines = []
+    for section, table in doc.items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in table.items()]
+    path.write_text("\n".join(lines) + "\n")
+    tomllib.loads(path.read_text())  # the helper itself must write valid TOML
+    return str(path)
+
+
+def test_help_lists_every_stage():
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for command in ("run", "behavior", "collect", "train", "adapt", "evaluate", "families"):
+        assert command in result.output
+
+
+def test_tiny_run_end_to_end_json_then_cached(tmp_path, tiny_doc):
+    pipe = write_pipeline(tmp_path / "tiny.toml", tiny_doc)
+    lake = str(tmp_path / "lake")
+    first = runner.invoke(app, ["run", pipe, "--lake", lake, "--json", "-q"])
+    assert first.exit_code == 0, first.output
+    doc = json.loads(first.stdout)
+    assert len(doc["results"]) == 5
+    assert all(math.isfinite(r["prediction_error"]["mean"]) for r in doc["results"])
+    assert not any(s["cached"] for s in doc["stages"].values())
+    second = json.loads(runner.invoke(app, ["run", pipe, "--lake", lake, "--json", "-q"]).stdout)
+    assert all(s["cached"] for s in second["stages"].values())
+    assert second["results"] == doc["results"]
+    forced = runner.invoke(app, ["run", pipe, "--lake", lake, "--json", "-q", "--force", "adapt"])
+    stages = json.loads(forced.stdout)["stages"]
+    assert not stages["adapt"]["cached"] and stages["evaluate"]["cached"]
+    table = runner.invoke(app, ["run", pipe, "--lake", lake, "-q"])
+    assert table.exit_code == 0 and "outside" in table.stdout
+    listing = json.loads(runner.invoke(app, ["lake", "ls", "--lake", lake, "--json"]).stdout)
+    assert {r["kind"] for r in listing} == {"policies", "datasets", "models", "adapted", "evals"}
+
+
+def test_stage_subcommand_runs_one_stage(tmp_path, tiny_doc):
+    pipe = write_pipeline(tmp_path / "tiny.toml", tiny_doc)
+    result = runner.invoke(app, ["behavior", pipe, "--lake", str(tmp_path / "lake"), "-q"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["stage"] == "behavior"
+
+
+def test_families_json():
+    result = runner.invoke(app, ["families", "--json"])
+    rows = {r["name"]: r for r in json.loads(result.stdout)}
+    assert rows["cartpole_force"]["test_tasks"][4] == {"force": 18.0}
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda d: d["pipeline"].update(family="nope"), "unknown family 'nope'"),
+        (lambda d: d["train"].update(stepz=3), "unknown keys ['stepz']"),
+        (lambda d: d["train"].update(steps="many"), "expected int"),
+        (lambda d: d.update(bogus={"a": 1}), "unknown sections ['bogus']"),
+        (lambda d: d["collect"].update(quality="great"), "quality 'great'"),
+    ],
+)
+def test_bad_pipeline_exits_2_and_writes_nothing(tmp_path, tiny_doc, mutate, message):
+    mutate(tiny_doc)
+    pipe = write_pipeline(tmp_path / "bad.toml", tiny_doc)
+    result = runner.invoke(app, ["run", pipe, "--lake", str(tmp_path / "lake")])
+    assert result.exit_code == 2
+    assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "lake").exists()
+
+
+def test_malformed_toml_unknown_stage_and_missing_upstream(tmp_path, tiny_doc):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[pipeline\nfamily = 1\n")
+    lake = str(tmp_path / "lake")
+    r = runner.invoke(app, ["run", str(bad), "--lake", lake])
+    assert r.exit_code == 2 and "malformed pipeline file" in r.stderr
+    pipe = write_pipeline(tmp_path / "tiny.toml", tiny_doc)
+    r = runner.invoke(app, ["run", pipe, "--lake", lake, "--force", "fly"])
+    assert r.exit_code == 2 and "unknown stage 'fly'" in r.stderr
+    r = runner.invoke(app, ["train", pipe, "--lake", lake, "-q"])
+    assert r.exit_code == 2 and "missing upstream artifact" in r.stderr
+    assert not (tmp_path / "lake" / "models").exists()
+    r = runner.invoke(app, ["run", str(tmp_path / "absent.toml"), "--lake", lake])
+    assert r.exit_code == 2 and "not found" in r.stderr
+
+
+def test_a_folder_that_is_not_a_lake_is_refused(tmp_path, tiny_doc):
+    pipe = write_pipeline(tmp_path / "tiny.toml", tiny_doc)
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "notes.txt").write_text("precious")
+    r = runner.invoke(app, ["run", pipe, "--lake", str(tmp_path / "home")])
+    assert r.exit_code == 2 and "is not a lake" in r.stderr
+    assert [p.name for p in (tmp_path / "home").iterdir()] == ["notes.txt"]

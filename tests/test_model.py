@@ -1,0 +1,101 @@
+"""The meta-model: Eq. 2's terms, and learning a toy HiP-MDP whose parameter it must infer."""
+
+import numpy as np
+import torch
+
+from pldmm_offline.data import EpisodeBuilder
+from pldmm_offline.model import Batch, MetaModel, MetaModelConfig, ensemble_std
+from pldmm_offline.training import ContextSampler, TrainConfig, Trainer, build_model
+
+SMALL = MetaModelConfig(
+    latent_dim=4, decoder_width=64, encoder_width=32, encoder_ff_width=64, encoder_layers=1
+)
+
+
+def toy_data(thetas, episodes=20, steps=20, seed=0):
+    """s' = 0.9 s + theta * a, 2-D state, 2-D action: theta is the hidden parameter."""
+    rng = np.random.default_rng(seed)
+    b = EpisodeBuilder()
+    ep = 0
+    for theta in thetas:
+        for _ in range(episodes):
+            s = rng.normal(size=2).astype(np.float32)
+            for t in range(steps):
+                a = rng.uniform(-1, 1, size=2).astype(np.float32)
+                nxt = (0.9 * s + theta * a).astype(np.float32)
+                b.add([ep], [t], [s], [a], [nxt], [0.0], [False], [t == steps - 1])
+                s = nxt
+            ep += 1
+    return b.build(discrete=False).validate()
+
+
+def batch(model_dims=(2, 2), b=3, n=4, L=5, t=6, identical=False):
+    s, a = model_dims
+    g = torch.Generator().manual_seed(0)
+    ctx_shape = (b, 1 if identical else n, L)
+    ctx = [torch.randn(*ctx_shape, d, generator=g) for d in (s, a, s)]
+    if identical:
+        ctx = [c.expand(b, n, L, c.shape[-1]) for c in ctx]
+    return Batch(
+        *ctx,
+        torch.randn(b, t, s, generator=g),
+        torch.randn(b, t, a, generator=g),
+        torch.randn(b, t, s, generator=g),
+        torch.randn(b, t, generator=g),
+    )
+
+
+def test_l_meta_is_zero_for_identical_contexts_and_has_finite_gradients():
+    model = MetaModel(2, 2, False, SMALL)
+    losses = model.loss(batch(identical=True))
+    assert float(losses.meta.detach()) == 0.0
+    losses.total.backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_l_meta_gradient_reaches_the_encoder():
+    model = MetaModel(2, 2, False, SMALL)
+    losses = model.loss(batch())
+    assert float(losses.meta.detach()) > 0
+    losses.meta.backward()
+    grads = [p.grad for p in model.encoder.parameters()]
+    assert all(g is not None for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def test_ensemble_std_matches_torch_std_away_from_zero():
+    x = torch.randn(5, 7, 3)
+    torch.testing.assert_close(ensemble_std(x, dim=1), x.std(dim=1, unbiased=False))
+
+
+def test_context_rows_are_consecutive_within_one_episode():
+    data = toy_data([0.5], episodes=3, steps=7)
+    sampler = ContextSampler(data, context_length=5)
+    rows = sampler.context_rows(np.array([0, 2, 1]), n=4, rng=np.random.default_rng(0))
+    assert rows.shape == (3, 4, 5)
+    for e, r in zip([0, 2, 1], rows):
+        assert set(data.episode[r.ravel()]) == {e}
+        assert (np.diff(r, axis=-1) == 1).all()
+
+
+def test_learns_a_toy_hip_mdp_and_infers_its_parameter():
+    thetas = [-1.0, -0.5, 0.5, 1.0]
+    data = toy_data(thetas)
+    model = build_model(data, 2, SMALL, seed=0)
+    Trainer(model, data, TrainConfig(steps=600, batch_size=128, lr=1e-3)).run()
+    test = toy_data(thetas, episodes=2, seed=1)
+    starts, lengths = test.episode_bounds()
+    obs, act, nxt = (torch.as_tensor(getattr(test, k)) for k in ("obs", "action", "next_obs"))
+    with torch.no_grad():
+
+        def error(target_task, context_task):
+            e_ctx, e_tgt = 2 * context_task, 2 * target_task
+            rows = starts[e_ctx] + np.arange(5)
+            z = model.encode(obs[rows], act[rows], nxt[rows])
+            r = np.arange(starts[e_tgt + 1], starts[e_tgt + 1] + lengths[e_tgt + 1])
+            pred = model.next_obs(z.expand(len(r), -1), obs[r], act[r])
+            return float(((pred - nxt[r]) ** 2).mean())
+
+        right = np.mean([error(i, i) for i in range(4)])
+        wrong = np.mean([error(i, 3 - i) for i in range(4)])  # opposite-sign theta
+    assert right < 0.25 * wrong, (right, wrong)

@@ -1,0 +1,154 @@
+"""The stage cache, atomic commits and resumable training, on the tiny pipeline."""
+
+import contextlib
+import math
+import shutil
+
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from lake.errors import MissingArtifactError
+from lake.store import MANIFEST, Lake
+from pipelines.cache import plan
+from pipelines.progress import Bar, Reporter
+from pipelines.spec import spec_from_dict
+from pipelines.stages import load_model, load_personalized, make_context, run_stage
+from pldmm_offline.adaptation import PersonalizedEnv
+from pldmm_offline.families import get_family
+
+
+def test_tiny_run_has_five_finite_results(tiny_run):
+    _, _, result = tiny_run
+    doc = result.to_json()
+    assert set(doc["stages"]) == {"behavior", "collect", "train", "adapt", "evaluate"}
+    assert [r["param"] for r in doc["results"]] == [3, 7, 10, 13, 18]
+    for r in doc["results"]:
+        for field in ("prediction_error", "mpc_return"):
+            assert math.isfinite(r[field]["mean"]) and math.isfinite(r[field]["std"])
+        assert r["mpc_return"]["mean"] >= 1
+
+
+def test_rerun_is_all_cached(tiny_run):
+    lake, spec, first = tiny_run
+    ctx = make_context(lake, spec, Reporter(enabled=False))
+    for stage, outcome in first.stages.items():
+        again = run_stage(ctx, stage)
+        assert again.cached and again.key == outcome.key
+
+
+def test_key_changes_with_config_and_with_upstream(tiny_doc):
+    base = plan(spec_from_dict(tiny_doc))
+    tiny_doc["train"]["steps"] = 21
+    more_steps = plan(spec_from_dict(tiny_doc))
+    assert more_steps["train"].key != base["train"].key
+    assert more_steps["collect"].key == base["collect"].key
+    # an upstream change (behavior budget) moves every downstream key
+    tiny_doc["behavior"]["timesteps"] = 301
+    other = plan(spec_from_dict(tiny_doc))
+    for stage in ("behavior", "collect", "train", "adapt", "evaluate"):
+        assert other[stage].key != more_steps[stage].key
+
+
+def test_config_change_misses_the_cache(tiny_run, tiny_doc):
+    lake, _, first = tiny_run
+    tiny_doc["evaluate"]["horizon"] = 2
+    ctx = make_context(lake, spec_from_dict(tiny_doc), Reporter(enabled=False))
+    assert run_stage(ctx, "adapt").cached
+    outcome = run_stage(ctx, "evaluate")
+    assert not outcome.cached and outcome.key != first.stages["evaluate"].key
+
+
+def test_exception_mid_write_commits_nothing(tmp_path):
+    lake = Lake(tmp_path / "lake")
+    with pytest.raises(RuntimeError):
+        with lake.commit("models", "ab" * 12, {"x": 1}) as w:
+            w.file("half.bin").write_bytes(b"partial")
+            raise RuntimeError("killed")
+    assert not lake.exists("models", "ab" * 12)
+    assert list((tmp_path / "lake" / "models").iterdir()) == []
+
+
+def test_second_commit_of_the_same_key_keeps_the_first(tmp_path):
+    lake = Lake(tmp_path / "lake")
+    for content in (b"first", b"second"):
+        with lake.commit("evals", "cd" * 12, {}) as w:
+            w.file("x").write_bytes(content)
+    assert lake.get("evals", "cd" * 12).file("x").read_bytes() == b"first"
+
+
+def test_missing_upstream_is_a_clear_error(tmp_path, tiny_doc):
+    lake = Lake(tmp_path / "lake")
+    ctx = make_context(lake, spec_from_dict(tiny_doc), Reporter(enabled=False))
+    with pytest.raises(MissingArtifactError, match="run `pldmm collect`"):
+        run_stage(ctx, "train")
+    assert not (tmp_path / "lake" / "models").exists()
+
+
+class _TrainBar:
+    def __init__(self, reporter):
+        self.reporter = reporter
+
+    def advance(self, n=1):
+        pass
+
+    def update(self, completed):
+        r = self.reporter
+        if r.first_update is None:
+            r.first_update = completed
+        if r.at is not None and completed > r.at:
+            raise KeyboardInterrupt  # like a batch job killed mid-training
+
+
+class _Interrupt(Reporter):
+    """A reporter whose training bar records where training started and can stop it."""
+
+    def __init__(self, at):
+        super().__init__(enabled=False)
+        self.at, self.first_update = at, None
+
+    @contextlib.contextmanager
+    def bar(self, description, total):
+        yield _TrainBar(self) if description.startswith("train") else Bar(None, None)
+
+
+def test_train_resumes_from_its_checkpoint(tiny_run, tiny_doc, tmp_path):
+    lake, spec, first = tiny_run
+    # an identical pipeline in a fresh lake that shares the upstream artifacts
+    fresh = Lake(tmp_path / "lake")
+    for stage in ("behavior", "collect"):
+        k = plan(spec)[stage]
+        src = lake.get(k.kind, k.key).path
+        (fresh.root / k.kind).mkdir(exist_ok=True)
+        shutil.copytree(src, fresh.root / k.kind / k.key)
+    interrupted = _Interrupt(at=15)  # after the checkpoint at step 10
+    ctx = make_context(fresh, spec, interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_stage(ctx, "train")
+    k = ctx.keys["train"]
+    assert not fresh.exists(k.kind, k.key)
+    assert not any(p.name.startswith(".tmp") for p in (fresh.root / "models").iterdir())
+    assert (fresh.root / "_work" / "models" / k.key / "checkpoint.pt").is_file()
+    resumed = _Interrupt(at=None)
+    outcome = run_stage(make_context(fresh, spec, resumed), "train")
+    assert resumed.first_update == 10 and not outcome.cached
+    assert (fresh.root / "models" / k.key / MANIFEST).is_file()
+    assert not (fresh.root / "_work" / "models" / k.key).exists()
+    # resuming reproduces the uninterrupted run's weights
+    a = torch.load(fresh.get(k.kind, k.key).file("model.pt"), weights_only=True)
+    b = torch.load(lake.get(k.kind, k.key).file("model.pt"), weights_only=True)
+    for name in a:
+        torch.testing.assert_close(a[name], b[name])
+
+
+def test_personalized_env_passes_the_gymnasium_checker(tiny_run):
+    lake, spec, _ = tiny_run
+    ctx = make_context(lake, spec, Reporter(enabled=False))
+    pm = load_personalized(ctx)["test-01"]
+    fam = get_family("cartpole_force")
+    real = fam.env(fam.test_tasks[1])
+    env = PersonalizedEnv(pm, fam, real.observation_space, real.action_space)
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    assert any((obs == s.numpy()).all() for s in pm.initial_states)
+    assert load_model(ctx).cfg.latent_dim == 4
