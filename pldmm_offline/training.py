@@ -84,7 +84,7 @@ class ContextSampler:
 def build_model(
     data: Transitions, action_dim: int, cfg: MetaModelConfig, seed: int = 0
 ) -> MetaModel:
-    """A fresh :class:`MetaModel`, initialized from ``seed``, with normalizers fitted on ``data``."""
+    """A fresh :class:`MetaModel` initialized from ``seed``, normalizers fitted on ``data``."""
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         model = MetaModel(data.obs_dim, action_dim, data.discrete, cfg)
