@@ -31,7 +31,7 @@ from pldmm_offline.data import Transitions
 from pldmm_offline.evaluation import Summary, episode_returns, mpc_return, prediction_error
 from pldmm_offline.families import TaskFamily, get_family, task_label
 from pldmm_offline.model import MetaModel, MetaModelConfig
-from pldmm_offline.planning import RandomShootingConfig, RandomShootingMPC
+from pldmm_offline.planning import CEMConfig, CEMPlanner, RandomShootingConfig, RandomShootingMPC
 from pldmm_offline.training import Trainer, build_model
 
 from .cache import STAGES, StageKey, plan
@@ -258,14 +258,22 @@ def load_personalized(ctx: StageContext) -> dict[str, PersonalizedModel]:
 
 
 # ----- evaluate ---------------------------------------------------------------------------
-def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
+def make_planner(ctx: StageContext, pm: PersonalizedModel, params: dict, seed: int):
+    """Random shooting for discrete action spaces, CEM for boxes (§4.3)."""
     cfg, fam = ctx.spec.evaluate, ctx.family
     space = fam.env(fam.nominal).action_space
-    if not isinstance(space, gym.spaces.Discrete):
-        raise PipelineError(
-            f"family {fam.name!r} has continuous actions; CEM planning is not implemented yet "
-            "(only random shooting for discrete actions)"
-        )
+    generator = torch.Generator().manual_seed(seed)
+    reward_fn = fam.reward_fn_for(params)
+    if isinstance(space, gym.spaces.Discrete):
+        rs = RandomShootingConfig(cfg.candidates, cfg.horizon)
+        return RandomShootingMPC(pm, reward_fn, fam.termination_fn, int(space.n), rs, generator)
+    cem = CEMConfig(cfg.candidates, cfg.horizon, cfg.elites, cfg.iterations, cfg.smoothing)
+    low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+    return CEMPlanner(pm, reward_fn, fam.termination_fn, low, high, cem, generator)
+
+
+def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
+    cfg, fam = ctx.spec.evaluate, ctx.family
     models = load_personalized(ctx)
     tasks = {tid: params for tid, split, params in task_ids(fam) if split == "test"}
     results = []
@@ -273,13 +281,7 @@ def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
         for i, (tid, params) in enumerate(tasks.items()):
             pm = models[tid]
             pe = prediction_error(fam, params, pm, cfg.prediction_repeats, _seed(cfg.seed, i, 0))
-            planner = RandomShootingMPC(
-                pm,
-                fam,
-                int(space.n),
-                RandomShootingConfig(cfg.candidates, cfg.horizon),
-                torch.Generator().manual_seed(_seed(cfg.seed, i, 1)),
-            )
+            planner = make_planner(ctx, pm, params, _seed(cfg.seed, i, 1))
             ret, per_repeat = mpc_return(
                 fam, params, planner.act, cfg.mpc_episodes, cfg.mpc_repeats, _seed(cfg.seed, i, 2)
             )

@@ -23,8 +23,11 @@ class EvaluateConfig:
     prediction_repeats: int = 200  # §5.3: episodes per test task
     mpc_episodes: int = 20  # §5.4: episodes per repeat
     mpc_repeats: int = 5  # §5.4
-    candidates: int = 200  # MPC candidates C (§4.3)
-    horizon: int = 30  # MPC horizon h (§4.3)
+    candidates: int = 200  # MPC candidates C (§4.3; CaDM/PerSim use 200)
+    horizon: int = 30  # MPC horizon h (§4.3; CaDM/PerSim use 30)
+    elites: int = 50  # CEM only (continuous actions)
+    iterations: int = 5  # CEM only
+    smoothing: float = 0.1  # CEM only
     seed: int = 0
 
     def to_dict(self) -> dict:

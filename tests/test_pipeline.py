@@ -109,7 +109,7 @@ class _Interrupt(Reporter):
 
     @contextlib.contextmanager
     def bar(self, description, total):
-        yield _TrainBar(self) if description.startswith("train") else Bar(None, None)
+        yield _TrainBar(self) if description.startswith("train") else Bar()
 
 
 def test_train_resumes_from_its_checkpoint(tiny_run, tiny_doc, tmp_path):

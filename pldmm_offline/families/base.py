@@ -56,6 +56,10 @@ class TaskFamily:
         nominal: parameter values of the unmodified task that the behavior policy is trained on.
         varies: ``"transition"`` or ``"reward"``: what the parameters change.
         gym_id: the id under which :func:`register_family` registers ``make_env`` with gymnasium.
+        description: one line for ``pldmm families``.
+        task_reward_fn: for reward-varying families, builds the batched reward of one task
+            (``reward_fn`` is then the reward shared by all tasks, if any, used for checks).
+        extra: free-form facts about the family (e.g. which MuJoCo fields it scales).
     """
 
     name: str
@@ -71,7 +75,13 @@ class TaskFamily:
     varies: Literal["transition", "reward"] = "transition"
     gym_id: str | None = None
     description: str = ""
+    task_reward_fn: Callable[[Params], RewardFn] | None = None
     extra: Mapping[str, object] = field(default_factory=dict)
+
+    def reward_fn_for(self, task: Params) -> RewardFn:
+        """The true reward of ``task``: ``task_reward_fn(task)`` for families whose parameters
+        move the reward (``varies == "reward"``), else the shared ``reward_fn``."""
+        return self.task_reward_fn(task) if self.task_reward_fn is not None else self.reward_fn
 
     def in_range(self, task: Params) -> bool:
         """True when every parameter of ``task`` lies in the training range."""
