@@ -82,7 +82,25 @@ class GaussianMLP(nn.Module):
         self.min_log_std = nn.Parameter(torch.full((out_dim,), -10.0))
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(x).chunk(2, dim=-1)
+        return self.head(self.net(x))
+
+    def forward_split(
+        self, x_a: torch.Tensor, x_b: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``forward(cat([x_a, x_b], -1))`` for inputs that only meet by broadcasting.
+
+        The first layer is linear, so ``W [x_a; x_b] = W_a x_a + W_b x_b``: each part is
+        multiplied at its own (smaller) batch shape and the sum broadcasts. In training, x_a is
+        the latent of each (trajectory, context), (B, 1, N, Z), and x_b the (s, a) of each
+        target, (B, T, 1, S + A); the concatenated (B, T, N, ·) input is never built.
+        """
+        first = self.net[0]
+        d = x_a.shape[-1]
+        h = F.linear(x_a, first.weight[:, :d]) + F.linear(x_b, first.weight[:, d:], first.bias)
+        return self.head(self.net[1:](h))
+
+    def head(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = out.chunk(2, dim=-1)
         log_std = self.max_log_std - F.softplus(self.max_log_std - log_std)
         log_std = self.min_log_std + F.softplus(log_std - self.min_log_std)
         return mean, log_std
@@ -232,22 +250,14 @@ class MetaModel(nn.Module):
     def loss(self, batch: Batch) -> Losses:
         """Loss = L_pred + beta * L_meta (Eq. 2), plus the reward model's NLL (Alg. 1, l. 22)."""
         z = self.encode(batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs)  # (B, N, Z)
-        n = z.shape[1]
-        t = batch.obs.shape[1]
-        # every target transition of a trajectory is predicted once per context: (B, T, N, ·)
-        z_bt = z[:, None].expand(-1, t, -1, -1)
-        obs = batch.obs[:, :, None].expand(-1, -1, n, -1)
-        if self.discrete:
-            action = batch.action[:, :, None].expand(-1, -1, n)
-        else:
-            action = batch.action[:, :, None].expand(-1, -1, n, -1)
-        mean, log_std = self.decode(z_bt, obs, action)  # (B, T, N, S)
+        # every target transition of a trajectory is predicted once per context: (B, T, N, S)
+        sa = torch.cat([self.obs_norm(batch.obs), self.action_features(batch.action)], dim=-1)
+        mean, log_std = self.decoder.forward_split(z[:, None], sa[:, :, None])
         target = self.delta_norm(batch.next_obs - batch.obs)[:, :, None]  # (B, T, 1, S)
         l_pred = gaussian_nll(mean, log_std, target) + self.decoder.bound_penalty()
         l_meta = ensemble_std(mean, dim=2).mean()  # std over the N contexts
         # reward model on (s, a), a separate network (§4.1, last paragraph)
-        x = torch.cat([self.obs_norm(batch.obs), self.action_features(batch.action)], dim=-1)
-        r_mean, r_log_std = self.reward_model(x)
+        r_mean, r_log_std = self.reward_model(sa)
         r_target = self.reward_norm(batch.reward[..., None])
         l_reward = gaussian_nll(r_mean, r_log_std, r_target) + self.reward_model.bound_penalty()
         total = l_pred + self.cfg.beta * l_meta + l_reward

@@ -99,3 +99,12 @@ def test_learns_a_toy_hip_mdp_and_infers_its_parameter():
         right = np.mean([error(i, i) for i in range(4)])
         wrong = np.mean([error(i, 3 - i) for i in range(4)])  # opposite-sign theta
     assert right < 0.25 * wrong, (right, wrong)
+
+
+def test_split_decoder_equals_the_concatenated_decoder():
+    model = MetaModel(3, 2, False, SMALL)
+    z, sa = torch.randn(4, 1, 5, SMALL.latent_dim), torch.randn(4, 6, 1, 5)
+    full = model.decoder(torch.cat([z.expand(4, 6, 5, -1), sa.expand(4, 6, 5, -1)], dim=-1))
+    split = model.decoder.forward_split(z, sa)
+    for a, b in zip(full, split):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)

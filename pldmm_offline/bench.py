@@ -1,0 +1,167 @@
+"""Benchmarks of the method's hot loops: meta-model training steps and MPC planning.
+
+Numbers from here go into notes and docs, never into timed unit tests. Each benchmark measures
+its reference in the same process, so a reported ratio is side by side on one machine.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from .adaptation import PersonalizedModel
+from .data import EpisodeBuilder, Transitions
+from .model import MetaModel, MetaModelConfig
+from .planning import CEMConfig, CEMPlanner
+from .training import TrainConfig, Trainer, build_model
+
+# Table 7 (model-generalization settings) and Table 8 (OMRL settings): latent size and decoder
+# depth differ by environment; everything else is the MetaModelConfig default.
+PAPER_MODELS: dict[str, MetaModelConfig] = {
+    "small": MetaModelConfig(latent_dim=20, decoder_depth=2),  # MountainCar, CartPole, Point
+    "large": MetaModelConfig(latent_dim=64, decoder_depth=4),  # HalfCheetah, SlimHumanoid, ...
+}
+
+
+def synthetic_transitions(
+    obs_dim: int, action_dim: int, episodes: int, length: int, seed: int = 0
+) -> Transitions:
+    """Chained random-walk episodes of the given shapes (continuous actions)."""
+    rng = np.random.default_rng(seed)
+    b = EpisodeBuilder()
+    obs = rng.normal(size=(episodes, obs_dim)).astype(np.float32)
+    for t in range(length):
+        act = rng.uniform(-1, 1, size=(episodes, action_dim)).astype(np.float32)
+        nxt = (0.95 * obs + 0.1 * act.sum(1, keepdims=True)).astype(np.float32)
+        nxt += 0.01 * rng.normal(size=nxt.shape).astype(np.float32)
+        b.add(
+            np.arange(episodes),
+            np.full(episodes, t),
+            obs,
+            act,
+            nxt,
+            np.zeros(episodes),
+            np.zeros(episodes, bool),
+            np.full(episodes, t == length - 1),
+        )
+        obs = nxt
+    return b.build(discrete=False)
+
+
+def time_calls(fn: Callable[[], object], warmup: int, repeats: int) -> float:
+    """Seconds per call of ``fn`` after ``warmup`` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - t0) / repeats
+
+
+def train_steps_per_second(
+    data: Transitions,
+    model_cfg: MetaModelConfig,
+    train_cfg: TrainConfig,
+    steps: int,
+    warmup: int = 5,
+) -> tuple[float, list[float]]:
+    """Training steps per second and the per-step losses of ``steps`` steps."""
+    model = build_model(data, data.action.shape[1], model_cfg, seed=train_cfg.seed)
+    trainer = Trainer(model, data, train_cfg)
+    losses: list[float] = []
+    for _ in range(warmup):
+        trainer.train_step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        losses.append(trainer.train_step()["total"])
+    return steps / (time.perf_counter() - t0), losses
+
+
+def matmul_flops_per_second(rows: int, width: int, repeats: int = 50) -> float:
+    """This machine's fp32 rate on a (rows, width) @ (width, width) matmul, in FLOP/s."""
+    a, b = torch.randn(rows, width), torch.randn(width, width)
+    out = torch.empty(rows, width)
+    seconds = time_calls(lambda: torch.matmul(a, b, out=out), warmup=5, repeats=repeats)
+    return 2.0 * rows * width * width / seconds
+
+
+def decoder_flops_per_row(model: MetaModel) -> float:
+    """Multiply-add FLOPs of one decoder evaluation (all Linear layers)."""
+    return float(
+        sum(
+            2 * m.in_features * m.out_features
+            for m in model.decoder.modules()
+            if isinstance(m, torch.nn.Linear)
+        )
+    )
+
+
+def mpc_benchmark(
+    obs_dim: int,
+    action_dim: int,
+    model_cfg: MetaModelConfig,
+    cem: CEMConfig,
+    members: int = 5,
+    episodes: int = 1,
+    repeats: int = 3,
+) -> dict:
+    """CEM planning time per action on an untrained model of the given shapes.
+
+    ``peak_fraction`` is the planner's decoder FLOP rate over the fp32 matmul rate measured on
+    the decoder's hidden-layer shape in the same run.
+    """
+    model = MetaModel(obs_dim, action_dim, False, model_cfg).eval()
+    pm = PersonalizedModel(
+        model, torch.randn(members, model_cfg.latent_dim), torch.zeros(members, obs_dim)
+    )
+
+    def zero_reward(o, a, n):
+        return n[:, 0]
+
+    def never(o, a, n):
+        return torch.zeros(n.shape[0], dtype=torch.bool)
+
+    planner = CEMPlanner(
+        pm,
+        zero_reward,
+        never,
+        -torch.ones(action_dim),
+        torch.ones(action_dim),
+        cem,
+        torch.Generator().manual_seed(0),
+    )
+    obs = torch.zeros(episodes, obs_dim)
+    seconds = time_calls(lambda: planner.act(obs), warmup=1, repeats=repeats)
+    rows = episodes * cem.candidates * members * cem.horizon * cem.iterations
+    rows_per_s = rows / seconds
+    peak = matmul_flops_per_second(episodes * cem.candidates * members, model_cfg.decoder_width)
+    return {
+        "ms_per_action": 1000.0 * seconds / episodes,
+        "model_rows_per_s": rows_per_s,
+        "peak_fraction": rows_per_s * decoder_flops_per_row(model) / peak,
+        "matmul_gflops": peak / 1e9,
+    }
+
+
+def train_benchmark(
+    obs_dim: int, action_dim: int, model_cfg: MetaModelConfig, steps: int = 50, seed: int = 0
+) -> dict:
+    """Fast path (trajectory-major batches) against the naive reference (one trajectory per
+    target transition, so contexts are encoded per transition), same model and loss."""
+    data = synthetic_transitions(obs_dim, action_dim, episodes=200, length=200, seed=seed)
+    fast_cfg = TrainConfig(seed=seed)
+    ref_cfg = replace(fast_cfg, transitions_per_trajectory=1)
+    ref_steps = max(5, steps // 5)
+    ref, ref_losses = train_steps_per_second(data, model_cfg, ref_cfg, ref_steps, warmup=2)
+    fast, fast_losses = train_steps_per_second(data, model_cfg, fast_cfg, steps)
+    return {
+        "steps_per_s": fast,
+        "reference_steps_per_s": ref,
+        "ratio": fast / ref,
+        "fast_first_last_loss": [fast_losses[0], fast_losses[-1]],
+        "reference_first_last_loss": [ref_losses[0], ref_losses[-1]],
+    }
