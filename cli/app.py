@@ -195,34 +195,92 @@ def families(as_json: Annotated[bool, typer.Option("--json")] = False) -> None:
     out.print(table)
 
 
+def _open_lake(lake: str) -> Lake:
+    if not os.path.isdir(lake):
+        raise LakeError(f"no lake at {lake!r}")
+    return Lake(lake, create=False)
+
+
+def _summary(a) -> dict:
+    inputs = a.manifest.get("inputs", {})
+    config = inputs.get("config", {})
+    return {
+        "kind": a.kind,
+        "key": a.key,
+        "stage": inputs.get("stage"),
+        "family": config.get("family"),
+        "tasks": sorted(a.manifest.get("row_counts", {})) if a.kind == "datasets" else [],
+        "bytes": sum(f["bytes"] for f in a.manifest["files"].values()),
+        "created": a.manifest["created"],
+    }
+
+
 @lake_app.command("ls")
 @guarded
 def lake_ls(
     lake: LakeOpt = DEFAULT_LAKE, as_json: Annotated[bool, typer.Option("--json")] = False
 ) -> None:
-    """List the committed artifacts."""
-    if not os.path.isdir(lake):
-        raise LakeError(f"no lake at {lake!r}")
-    arts = Lake(lake, create=False).list()
-    rows = [
-        {
-            "kind": a.kind,
-            "key": a.key,
-            "stage": a.manifest["inputs"].get("stage"),
-            "created": a.manifest["created"],
-            "bytes": sum(f["bytes"] for f in a.manifest["files"].values()),
-        }
-        for a in arts
-    ]
+    """List the committed artifacts: key, kind, family, tasks, size, created."""
+    rows = [_summary(a) for a in _open_lake(lake).list()]
     if as_json:
         sys.stdout.write(json.dumps(rows, indent=2) + "\n")
         return
     table = Table(title=f"lake {lake}")
-    for col in ("kind", "key", "stage", "created", "bytes"):
+    for col in ("kind", "key", "stage", "family", "tasks", "bytes", "created"):
         table.add_column(col)
     for r in rows:
-        table.add_row(r["kind"], r["key"], str(r["stage"]), r["created"], str(r["bytes"]))
+        table.add_row(
+            r["kind"],
+            r["key"],
+            str(r["stage"]),
+            str(r["family"] or ""),
+            str(len(r["tasks"]) or ""),
+            str(r["bytes"]),
+            r["created"],
+        )
     out.print(table)
+
+
+@lake_app.command("show")
+@guarded
+def lake_show(
+    key: Annotated[str, typer.Argument(help="Artifact key (a unique prefix is enough).")],
+    lake: LakeOpt = DEFAULT_LAKE,
+) -> None:
+    """Print an artifact's manifest: inputs (config, upstream keys, versions), files, row
+    counts and metrics."""
+    art = _open_lake(lake).find(key)
+    sys.stdout.write(json.dumps({"path": str(art.path), **art.manifest}, indent=2) + "\n")
+
+
+@lake_app.command("verify")
+@guarded
+def lake_verify(
+    key: Annotated[str | None, typer.Argument(help="Only this artifact (key or prefix).")] = None,
+    lake: LakeOpt = DEFAULT_LAKE,
+) -> None:
+    """Re-hash files against their manifests; report every mismatch; exit 1 on any."""
+    store = _open_lake(lake)
+    arts = [store.find(key)] if key else store.list()
+    problems = store.verify(arts)
+    for line in problems:
+        typer.echo(line)
+    typer.echo(f"{len(arts)} artifacts checked, {len(problems)} problems", err=True)
+    if problems:
+        raise typer.Exit(1)
+
+
+@lake_app.command("gc")
+@guarded
+def lake_gc(
+    lake: LakeOpt = DEFAULT_LAKE,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Only list what would go.")] = False,
+) -> None:
+    """Remove temporary and orphaned folders left by killed runs (keeps resumable checkpoints).
+    Do not run it while a stage is writing to the same lake."""
+    store = _open_lake(lake)
+    for p in store.collect_garbage(dry_run=dry_run):
+        typer.echo(("would remove " if dry_run else "removed ") + str(p.relative_to(store.root)))
 
 
 def main() -> None:

@@ -205,3 +205,67 @@ class Lake:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         shutil.rmtree(self.root / "_work" / kind / key, ignore_errors=True)
+
+    # ----- catalog ---------------------------------------------------------------------
+    def find(self, key_prefix: str) -> Artifact:
+        """The one committed artifact whose key starts with ``key_prefix`` (any kind)."""
+        if not re.fullmatch(r"[0-9a-f]{4,64}", key_prefix):
+            raise LakeError(f"bad artifact key {key_prefix!r}: expected 4-64 lowercase hex digits")
+        hits = [a for a in self.list() if a.key.startswith(key_prefix)]
+        if not hits:
+            raise MissingArtifactError(f"no artifact with key {key_prefix!r} in lake {self.root}")
+        if len(hits) > 1:
+            names = ", ".join(f"{a.kind}/{a.key}" for a in hits)
+            raise LakeError(f"key {key_prefix!r} is ambiguous: {names}")
+        return hits[0]
+
+    def verify(self, artifacts: list[Artifact] | None = None) -> list[str]:
+        """Re-hash every file against its manifest; one line per mismatch (empty: all good)."""
+        problems = []
+        for a in self.list() if artifacts is None else artifacts:
+            listed = a.manifest.get("files", {})
+            for name, entry in sorted(listed.items()):
+                p = a.path / name
+                where = f"{a.kind}/{a.key}/{name}"
+                if not p.is_file():
+                    problems.append(f"{where}: missing")
+                elif p.stat().st_size != entry["bytes"]:
+                    problems.append(
+                        f"{where}: {p.stat().st_size} bytes, manifest says {entry['bytes']}"
+                    )
+                elif sha256_file(p) != entry["sha256"]:
+                    problems.append(f"{where}: sha256 mismatch")
+            for p in sorted(a.path.rglob("*")):
+                rel = str(p.relative_to(a.path))
+                if p.is_file() and rel != MANIFEST and rel not in listed:
+                    problems.append(f"{a.kind}/{a.key}/{rel}: not in the manifest")
+        return problems
+
+    def garbage(self) -> list[Path]:
+        """Folders left by killed runs: uncommitted ``.tmp-*``/``.trash-*`` folders, and scratch
+        state under ``_work/`` whose artifact has since been committed. Scratch state of an
+        unfinished stage (a checkpoint to resume from) is kept."""
+        out = []
+        for kind in KINDS:
+            folder = self.root / kind
+            if folder.is_dir():
+                out += sorted(
+                    p for p in folder.iterdir() if p.name.startswith((".tmp-", ".trash-"))
+                )
+            work = self.root / "_work" / kind
+            if work.is_dir():
+                out += sorted(
+                    p for p in work.iterdir() if not _KEY.match(p.name) or self.exists(kind, p.name)
+                )
+        return out
+
+    def collect_garbage(self, dry_run: bool = False) -> list[Path]:
+        """Remove :meth:`garbage` (unless ``dry_run``); return what was (or would be) removed.
+
+        Do not run it while a stage writes to this lake: its temporary folder would go too.
+        """
+        found = self.garbage()
+        if not dry_run:
+            for p in found:
+                shutil.rmtree(p, ignore_errors=True)
+        return found

@@ -1,0 +1,117 @@
+"""The lake's catalog: ls, show, verify (a flipped byte is caught), gc; Parquet readable
+without our code; bad files rejected at the boundary with one clear line."""
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from cli.app import app
+from lake.errors import LakeError
+from lake.store import Lake
+from lake.transitions import read_task, to_table
+
+runner = CliRunner()
+
+
+@pytest.fixture
+def lake_copy(tiny_run, tmp_path):
+    lake, spec, result = tiny_run
+    dst = tmp_path / "lake"
+    shutil.copytree(lake.root, dst)
+    return Lake(dst), result
+
+
+def _dataset(lake):
+    return lake.list("datasets")[0]
+
+
+def test_verify_catches_a_flipped_byte(lake_copy):
+    lake, _ = lake_copy
+    ok = runner.invoke(app, ["lake", "verify", "--lake", str(lake.root)])
+    assert ok.exit_code == 0 and "0 problems" in ok.stderr
+    part = _dataset(lake).path / "transitions" / "task=train-00" / "part-0.parquet"
+    data = bytearray(part.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    part.write_bytes(bytes(data))
+    bad = runner.invoke(app, ["lake", "verify", "--lake", str(lake.root)])
+    assert bad.exit_code == 1
+    assert "task=train-00/part-0.parquet: sha256 mismatch" in bad.stdout
+
+
+def test_show_and_ls(lake_copy):
+    lake, result = lake_copy
+    key = result.stages["collect"].key
+    shown = runner.invoke(app, ["lake", "show", key[:8], "--lake", str(lake.root)])
+    manifest = json.loads(shown.stdout)
+    assert manifest["kind"] == "datasets" and manifest["row_counts"]["test-00"] > 0
+    assert manifest["inputs"]["upstream"]["behavior"] == result.stages["behavior"].key
+    rows = json.loads(runner.invoke(app, ["lake", "ls", "--lake", str(lake.root), "--json"]).stdout)
+    ds_row = next(r for r in rows if r["kind"] == "datasets")
+    assert ds_row["family"] == "cartpole_force" and len(ds_row["tasks"]) == 10
+    missing = runner.invoke(app, ["lake", "show", "ffffffff", "--lake", str(lake.root)])
+    assert missing.exit_code == 2 and "no artifact" in missing.stderr
+
+
+def test_gc_removes_leftovers_but_keeps_resumable_checkpoints(lake_copy):
+    lake, result = lake_copy
+    stale = lake.root / "models" / ".tmp-deadbeefdeadbeef-1234"
+    stale.mkdir()
+    orphan = lake.work_dir("models", result.stages["train"].key)  # its artifact is committed
+    resumable = lake.work_dir("models", "ab" * 12)  # an unfinished stage
+    r = runner.invoke(app, ["lake", "gc", "--dry-run", "--lake", str(lake.root)])
+    assert stale.exists() and "would remove" in r.stdout
+    runner.invoke(app, ["lake", "gc", "--lake", str(lake.root)])
+    assert not stale.exists() and not orphan.exists() and resumable.exists()
+    assert runner.invoke(app, ["lake", "verify", "--lake", str(lake.root)]).exit_code == 0
+
+
+def test_parquet_reads_with_plain_pyarrow_dataset(tiny_run):
+    lake, _, _ = tiny_run
+    root = _dataset(lake).path / "transitions"
+    table = ds.dataset(root, format="parquet", partitioning="hive").to_table()
+    assert set(table.column("task").unique().to_pylist()) >= {"train-00", "test-04"}
+    assert table.schema.field("obs").type == pa.list_(pa.float32(), 4)
+    meta = json.loads(pq.read_schema(next(root.rglob("*.parquet"))).metadata[b"pldmm"])
+    assert meta["family"] == "cartpole_force" and meta["epsilon"] == 0.2
+
+
+def _write(tmp_path, cols, meta=None):
+    folder = tmp_path / "ds"
+    path = folder / "transitions" / "task=train-00" / "part-0.parquet"
+    path.parent.mkdir(parents=True)
+    pq.write_table(to_table(cols, meta or {}), path)
+    return folder, path
+
+
+def _cols(n=6):
+    obs = np.arange(n * 4, dtype=np.float32).reshape(n, 4)
+    return {
+        "episode": np.zeros(n, np.int64),
+        "step": np.arange(n, dtype=np.int32),
+        "obs": obs,
+        "action": np.zeros(n, np.int64),
+        "next_obs": obs + 1,
+        "reward": np.ones(n, np.float32),
+        "terminated": np.zeros(n, bool),
+        "truncated": np.zeros(n, bool),
+    }
+
+
+def test_bad_files_are_rejected_with_one_line(tmp_path):
+    cols = _cols()
+    cols["reward"][2] = np.nan
+    folder, path = _write(tmp_path, cols)
+    with pytest.raises(LakeError, match="'reward' contains NaN"):
+        read_task(folder, "train-00")
+    pq.write_table(to_table(_cols(), {}).drop(["next_obs"]), path)
+    with pytest.raises(LakeError, match=r"missing columns \['next_obs'\]"):
+        read_task(folder, "train-00")
+    path.write_bytes(path.read_bytes()[:40])
+    with pytest.raises(LakeError, match="unreadable"):
+        read_task(folder, "train-00")
