@@ -1,6 +1,16 @@
 """Task families (HiP-MDPs). Importing this package registers the built-in families."""
 
-from . import cartpole  # noqa: F401  (registers cartpole_force)
+# each module registers its families on import
+from . import (  # noqa: F401
+    ant_dir,  # ant_dir
+    cartpole,  # cartpole_force, cartpole_length
+    cheetah_vel,  # cheetah_vel
+    halfcheetah,  # halfcheetah_mass, halfcheetah_damping
+    mountaincar,  # mountaincar_gravity
+    param_envs,  # walker_param, hopper_param
+    point_robot,  # point_robot
+    slimhumanoid,  # slimhumanoid_mass, slimhumanoid_damping
+)
 from .base import (
     Params,
     TaskFamily,

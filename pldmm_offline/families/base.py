@@ -104,8 +104,28 @@ def register_family(family: TaskFamily, *, replace: bool = False) -> TaskFamily:
         raise ValueError(f"a family named {family.name!r} is already registered")
     _REGISTRY[family.name] = family
     if family.gym_id is not None and (replace or family.gym_id not in gym.registry):
-        gym.register(id=family.gym_id, entry_point=family.make_env)
+        gym.register(id=family.gym_id, entry_point=entry_point(family.make_env))
     return family
+
+
+def entry_point(fn: Callable[..., gym.Env]) -> str | Callable[..., gym.Env]:
+    """``"module:function"`` for a module-level function, else ``fn`` itself.
+
+    A string entry point makes the env spec serializable, so a Minari dataset's
+    ``recover_environment()`` can rebuild the parameterized env in a fresh process.
+    """
+    qualname = getattr(fn, "__qualname__", "")
+    if "<" in qualname or not getattr(fn, "__module__", None):
+        return fn
+    return f"{fn.__module__}:{qualname}"
+
+
+def family_of_gym_id(gym_id: str) -> TaskFamily:
+    """The registered family whose env is registered as ``gym_id``."""
+    for family in _REGISTRY.values():
+        if family.gym_id == gym_id:
+            return family
+    raise UnknownFamilyError(f"no registered family has the gymnasium id {gym_id!r}")
 
 
 def get_family(name: str) -> TaskFamily:

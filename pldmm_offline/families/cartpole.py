@@ -3,6 +3,9 @@
 The env is gymnasium's own :class:`~gymnasium.envs.classic_control.cartpole.CartPoleEnv` with
 ``force_mag`` set, so at force 10 it *is* CartPole-v1's transition function. The episode limit
 is 200 steps as in the paper (B.1.2, "maximum of 200 steps"), not CartPole-v1's 500.
+
+The module also registers ``cartpole_length`` (B.1.2, Table 5): the same env with gymnasium's
+``length`` (half the pole length, default 0.5) set instead of the force.
 """
 
 from __future__ import annotations
@@ -69,5 +72,32 @@ CARTPOLE_FORCE = register_family(
         varies="transition",
         gym_id="pldmm/CartPoleForce-v0",
         description="CartPole, push force varies (paper B.1.2, Table 5)",
+    )
+)
+
+
+def _length_env(length: float = 0.5, **kwargs) -> gym.Env:
+    return make_cartpole(length=length, **kwargs)
+
+
+# Table 5's "length" is gymnasium's ``length`` attribute, which is *half* the pole length
+# (default 0.5); the termination thresholds do not depend on it, so reward and termination are
+# CartPole's.
+CARTPOLE_LENGTH = register_family(
+    TaskFamily(
+        name="cartpole_length",
+        params=("length",),
+        train_tasks=tuple({"length": v} for v in (0.3, 0.4, 0.5, 0.6, 0.7)),
+        test_tasks=tuple({"length": v} for v in (0.15, 0.35, 0.5, 0.65, 0.85)),
+        train_range={"length": (0.3, 0.7)},
+        make_env=_length_env,
+        reward_fn=cartpole_reward,
+        termination_fn=cartpole_termination,
+        max_episode_steps=MAX_EPISODE_STEPS,
+        nominal={"length": 0.5},
+        varies="transition",
+        gym_id="pldmm/CartPoleLength-v0",
+        description="CartPole, (half) pole length varies (paper B.1.2, Table 5)",
+        extra={"scaled": "CartPoleEnv.length (half the pole length) and polemass_length"},
     )
 )
