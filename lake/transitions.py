@@ -1,4 +1,9 @@
-"""Transition tables as hive-partitioned Parquet: ``transitions/task=<task_id>/part-0.parquet``.
+"""Transition tables, one partition per task: ``transitions/task=<task_id>/part-0.<ext>``.
+
+Two storage formats hold the same content: hive-partitioned **Parquet** (``.parquet``, the
+default, readable by pyarrow.dataset, pandas, polars or duckdb without our code) and **HDF5**
+(``.h5``, one dataset per column, float vectors as 2-D arrays). The format is chosen at
+collect time; every reader accepts both.
 
 Columns (schema version 1):
 
@@ -28,6 +33,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -78,50 +84,130 @@ def _unpack_list(col: pa.ChunkedArray, name: str) -> np.ndarray:
     return values.reshape(len(col), col.type.list_size)
 
 
-def from_table(table: pa.Table, where: str) -> dict[str, np.ndarray]:
-    """An Arrow table -> checked numpy columns. ``where`` names the source in error messages."""
-    missing = [c for c in COLUMNS if c not in table.column_names]
+def check_columns(raw: dict[str, np.ndarray], where: str) -> dict[str, np.ndarray]:
+    """Raw arrays of any source -> columns with the schema's dtypes and shapes, or LakeError.
+
+    ``where`` names the source in the one-line error message.
+    """
+    missing = [c for c in COLUMNS if c not in raw]
     if missing:
         raise LakeError(f"{where}: missing columns {missing}")
+    n = len(raw["obs"])
+    for name in COLUMNS:
+        if len(raw[name]) != n:
+            raise LakeError(f"{where}: column {name!r} has {len(raw[name])} rows, expected {n}")
     cols: dict[str, np.ndarray] = {}
     for name in ("obs", "next_obs"):
-        cols[name] = _unpack_list(table[name], f"{where}: {name}")
+        x = np.asarray(raw[name])
+        if x.ndim != 2 or not np.issubdtype(x.dtype, np.floating):
+            raise LakeError(
+                f"{where}: column {name!r} must be (T, S) floats, got {x.dtype}{x.shape}"
+            )
+        cols[name] = x.astype(np.float32)
     if cols["obs"].shape != cols["next_obs"].shape:
         raise LakeError(
             f"{where}: obs has shape {cols['obs'].shape} but next_obs {cols['next_obs'].shape}"
         )
-    action = table["action"]
-    if pa.types.is_fixed_size_list(action.type):
-        cols["action"] = _unpack_list(action, f"{where}: action")
-    elif pa.types.is_integer(action.type):
-        cols["action"] = action.to_numpy().astype(np.int64)
+    action = np.asarray(raw["action"])
+    if action.ndim == 1 and np.issubdtype(action.dtype, np.integer):
+        cols["action"] = action.astype(np.int64)
+    elif action.ndim == 2 and np.issubdtype(action.dtype, np.floating):
+        cols["action"] = action.astype(np.float32)
     else:
-        raise LakeError(f"{where}: column 'action' has unsupported type {action.type}")
+        raise LakeError(
+            f"{where}: column 'action' must be (T,) integers or (T, A) floats, "
+            f"got {action.dtype}{action.shape}"
+        )
     for name, dtype in (("episode", np.int64), ("step", np.int32), ("reward", np.float32)):
-        col = table[name]
-        if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
-            raise LakeError(f"{where}: column {name!r} has type {col.type}, expected a number")
-        if col.null_count:
-            raise LakeError(f"{where}: column {name!r} has null values")
-        cols[name] = col.to_numpy().astype(dtype)
+        x = np.asarray(raw[name])
+        if x.ndim != 1 or not (
+            np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)
+        ):
+            raise LakeError(
+                f"{where}: column {name!r} must be (T,) numbers, got {x.dtype}{x.shape}"
+            )
+        cols[name] = x.astype(dtype)
     for name in ("terminated", "truncated"):
-        if not pa.types.is_boolean(table[name].type):
-            raise LakeError(f"{where}: column {name!r} has type {table[name].type}, expected bool")
-        cols[name] = table[name].to_numpy(zero_copy_only=False).astype(bool)
+        x = np.asarray(raw[name])
+        if x.ndim != 1 or x.dtype != np.bool_:
+            raise LakeError(f"{where}: column {name!r} must be (T,) bool, got {x.dtype}{x.shape}")
+        cols[name] = x
     for name in ("obs", "next_obs", "reward") + (("action",) if cols["action"].ndim == 2 else ()):
         if not np.isfinite(cols[name]).all():
             raise LakeError(f"{where}: column {name!r} contains NaN or inf values")
     return cols
 
 
+def from_table(table: pa.Table, where: str) -> dict[str, np.ndarray]:
+    """An Arrow table -> checked numpy columns. ``where`` names the source in error messages."""
+    missing = [c for c in COLUMNS if c not in table.column_names]
+    if missing:
+        raise LakeError(f"{where}: missing columns {missing}")
+    raw: dict[str, np.ndarray] = {}
+    for name in COLUMNS:
+        col = table[name]
+        if pa.types.is_fixed_size_list(col.type):
+            raw[name] = _unpack_list(col, f"{where}: {name}")
+        elif pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+            raise LakeError(f"{where}: column {name!r} has variable-length lists ({col.type})")
+        else:
+            if col.null_count:
+                raise LakeError(f"{where}: column {name!r} has null values")
+            raw[name] = col.to_numpy(zero_copy_only=False)
+    return check_columns(raw, where)
+
+
+FORMATS = {"parquet": ".parquet", "hdf5": ".h5"}
+
+
+def _part(folder: Path, task_id: str, fmt: str) -> Path:
+    return folder / "transitions" / f"task={task_id}" / f"part-0{FORMATS[fmt]}"
+
+
+def write_task_hdf5(
+    folder: Path, task_id: str, cols: dict[str, np.ndarray], metadata: dict
+) -> Path:
+    """Write one task's transitions as HDF5: one dataset per column, metadata as an attribute."""
+    path = _part(folder, task_id, "hdf5")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        for name in COLUMNS:
+            f.create_dataset(name, data=cols[name], compression="gzip", compression_opts=4)
+        f.attrs["pldmm"] = json.dumps(metadata, sort_keys=True)
+    return path
+
+
+def write_any(
+    folder: Path, task_id: str, cols: dict[str, np.ndarray], metadata: dict, fmt: str
+) -> Path:
+    if fmt == "parquet":
+        return write_task(folder, task_id, cols, metadata)
+    if fmt == "hdf5":
+        return write_task_hdf5(folder, task_id, cols, metadata)
+    raise LakeError(f"unknown storage format {fmt!r} (known: {', '.join(FORMATS)})")
+
+
 def read_task(folder: Path, task_id: str) -> tuple[dict[str, np.ndarray], dict]:
-    """One task's checked columns and its metadata."""
-    path = folder / "transitions" / f"task={task_id}" / "part-0.parquet"
-    if not path.is_file():
-        raise LakeError(f"dataset {folder.name} has no task {task_id!r}")
-    try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as e:
-        raise LakeError(f"{path.name} of task {task_id!r} is unreadable: {e}") from None
-    meta = json.loads((table.schema.metadata or {}).get(META_KEY, b"{}"))
-    return from_table(table, f"task {task_id!r}"), meta
+    """One task's checked columns and its metadata, from Parquet or HDF5."""
+    where = f"task {task_id!r}"
+    path = _part(folder, task_id, "parquet")
+    if path.is_file():
+        try:
+            table = pq.read_table(path)
+        except (OSError, pa.ArrowException) as e:
+            raise LakeError(f"{path.name} of task {task_id!r} is unreadable: {e}") from None
+        meta = json.loads((table.schema.metadata or {}).get(META_KEY, b"{}"))
+        return from_table(table, where), meta
+    path = _part(folder, task_id, "hdf5")
+    if path.is_file():
+        try:
+            with h5py.File(path, "r") as f:
+                missing = [c for c in COLUMNS if c not in f]
+                if missing:
+                    raise LakeError(f"{where}: missing columns {missing}")
+                raw = {name: f[name][()] for name in COLUMNS}
+                meta = json.loads(f.attrs.get("pldmm", "{}"))
+        except (OSError, ValueError, KeyError) as e:
+            raise LakeError(f"{path.name} of task {task_id!r} is unreadable: {e}") from None
+        return check_columns(raw, where), meta
+    raise LakeError(f"dataset {folder.name} has no task {task_id!r}")

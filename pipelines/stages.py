@@ -23,7 +23,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from lake.errors import MissingArtifactError
 from lake.store import SCHEMA_VERSION, ArtifactWriter, Lake
-from lake.transitions import read_task, write_task
+from lake.transitions import read_task, write_any
 from pldmm_offline.adaptation import PersonalizedModel, adapt
 from pldmm_offline.behavior import BehaviorPolicy, train_behavior
 from pldmm_offline.collection import collect_task, epsilon_of
@@ -127,6 +127,7 @@ def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
         "family": fam.name,
         "quality": cfg.quality,
         "epsilon": eps,
+        "format": cfg.format,
         "seed": cfg.seed,
         "behavior": {
             "key": ctx.keys["behavior"].key,
@@ -146,7 +147,7 @@ def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
             data = collect_task(fam, params, policy, n, eps, _seed(cfg.seed, i), next_episode)
             next_episode += n
             meta = {**provenance, "task_id": task_id, "split": split, "params": params}
-            write_task(w.path, task_id, vars(data), meta)
+            write_any(w.path, task_id, vars(data), meta, cfg.format)
             returns = np.bincount(np.unique(data.episode, return_inverse=True)[1], data.reward)
             tasks.append(
                 {

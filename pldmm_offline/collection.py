@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -29,6 +30,7 @@ class CollectConfig:
     quality: str = "eps20"  # pure | eps20 | eps40 | random
     train_trajectories: int = 100  # per training task; B.1.5
     test_trajectories: int = 5  # per test task, used for adaptation (K); B.1.5
+    format: Literal["parquet", "hdf5"] = "parquet"  # storage format of the lake partitions
     seed: int = 0
 
     def to_dict(self) -> dict:

@@ -115,3 +115,21 @@ def test_bad_files_are_rejected_with_one_line(tmp_path):
     path.write_bytes(path.read_bytes()[:40])
     with pytest.raises(LakeError, match="unreadable"):
         read_task(folder, "train-00")
+
+
+def test_hdf5_holds_the_same_content_as_parquet(tiny_run, tiny_doc, tmp_path):
+    from pipelines.progress import Reporter
+    from pipelines.spec import spec_from_dict
+    from pipelines.stages import load_split, make_context, run_stage
+
+    lake, spec, result = tiny_run
+    tiny_doc["collect"]["format"] = "hdf5"
+    h5_spec = spec_from_dict(tiny_doc)
+    ctx = make_context(lake, h5_spec, Reporter(enabled=False))
+    run_stage(ctx, "collect")
+    assert list(lake.get("datasets", ctx.keys["collect"].key).path.rglob("*.h5"))
+    parquet = load_split(make_context(lake, spec, Reporter(enabled=False)), "train")
+    hdf5 = load_split(ctx, "train")
+    for (_, a), (_, b) in zip(parquet, hdf5, strict=True):
+        for name in ("obs", "action", "next_obs", "reward", "terminated", "episode", "step"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
