@@ -22,10 +22,11 @@ from lake.store import Lake
 from pipelines.errors import PipelineError
 from pipelines.progress import Reporter
 from pipelines.runner import run_pipeline
+from pipelines.sharing import export_minari, export_parquet, import_minari, import_parquet
 from pipelines.spec import load_spec
 from pipelines.stages import check_stage, make_context, run_stage
 from pldmm_offline.data import DataError
-from pldmm_offline.families import UnknownFamilyError, list_families
+from pldmm_offline.families import UnknownFamilyError, list_families, load_plugin_families
 
 DEFAULT_LAKE = "lake-data"
 BAD_INPUT = (PipelineError, LakeError, UnknownFamilyError, DataError)
@@ -283,7 +284,59 @@ def lake_gc(
         typer.echo(("would remove " if dry_run else "removed ") + str(p.relative_to(store.root)))
 
 
+@lake_app.command("export")
+@guarded
+def lake_export(
+    key: Annotated[str, typer.Argument(help="Dataset key (a unique prefix is enough).")],
+    out: Annotated[Path, typer.Option("--out", help="Target folder (for Minari: its root).")],
+    fmt: Annotated[str, typer.Option("--format", help="minari | parquet")] = "minari",
+    minari_format: Annotated[
+        str, typer.Option("--minari-format", help="Minari storage: hdf5 | arrow")
+    ] = "hdf5",
+    lake: LakeOpt = DEFAULT_LAKE,
+) -> None:
+    """Export a dataset: one Minari dataset per task, or a plain Parquet tree."""
+    store = _open_lake(lake)
+    if fmt == "minari":
+        for dataset_id in export_minari(store, key, out, minari_format):
+            typer.echo(dataset_id)
+    elif fmt == "parquet":
+        typer.echo(str(export_parquet(store, key, out)))
+    else:
+        raise PipelineError(f"unknown export format {fmt!r} (known: minari, parquet)")
+
+
+@lake_app.command("import")
+@guarded
+def lake_import(
+    minari_root: Annotated[
+        Path | None, typer.Option("--minari-root", help="Minari root holding the datasets.")
+    ] = None,
+    train: Annotated[
+        list[str] | None, typer.Option("--train", help="Minari id of a training task.")
+    ] = None,
+    test: Annotated[
+        list[str] | None, typer.Option("--test", help="Minari id of a test task.")
+    ] = None,
+    parquet: Annotated[
+        Path | None,
+        typer.Option("--parquet", help="A folder made by `lake export --format parquet`."),
+    ] = None,
+    lake: LakeOpt = DEFAULT_LAKE,
+) -> None:
+    """Bring a shared dataset into the lake; prints its key for `[pipeline] dataset = KEY`."""
+    store = Lake(lake)
+    if parquet is not None:
+        key = import_parquet(store, parquet)
+    elif minari_root is not None and train and test:
+        key = import_minari(store, minari_root, train, test)
+    else:
+        raise PipelineError("give --parquet DIR, or --minari-root DIR with --train and --test ids")
+    typer.echo(key)
+
+
 def main() -> None:
+    load_plugin_families()
     app()
 
 

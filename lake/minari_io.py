@@ -104,6 +104,7 @@ def export_task(
                 dataset_id,
                 episode_buffers(cols),
                 env=env_spec,
+                eval_env=env_spec,
                 observation_space=env.observation_space,
                 action_space=env.action_space,
                 algorithm_name=metadata.get("behavior", {}).get("algo"),

@@ -68,13 +68,17 @@ def stage_key(stage: str, config: dict, upstream: dict[str, str]) -> StageKey:
 
 
 def plan(spec: PipelineSpec) -> dict[str, StageKey]:
-    """The key of every stage of ``spec``, upstream first."""
+    """The key of every stage of ``spec``, upstream first (no ``behavior`` when the pipeline
+    trains on an imported dataset)."""
     fam = {"family": spec.family}
     keys: dict[str, StageKey] = {}
-    keys["behavior"] = stage_key("behavior", {**fam, **spec.behavior.to_dict()}, {})
-    keys["collect"] = stage_key(
-        "collect", {**fam, **spec.collect.to_dict()}, {"behavior": keys["behavior"].key}
-    )
+    if spec.dataset is not None:  # an imported dataset stands in for behavior + collect
+        keys["collect"] = StageKey("collect", spec.dataset, {"stage": "import", "upstream": {}})
+    else:
+        keys["behavior"] = stage_key("behavior", {**fam, **spec.behavior.to_dict()}, {})
+        keys["collect"] = stage_key(
+            "collect", {**fam, **spec.collect.to_dict()}, {"behavior": keys["behavior"].key}
+        )
     keys["train"] = stage_key(
         "train",
         {"model": spec.model.to_dict(), "train": spec.train.to_dict()},

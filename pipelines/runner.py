@@ -46,7 +46,7 @@ def run_pipeline(
     forced = {check_stage(s) for s in force}
     ctx = make_context(lake, spec, reporter or Reporter())
     outcomes = {}
-    for stage in STAGES:
+    for stage in (s for s in STAGES if s in ctx.keys):
         outcomes[stage] = run_stage(ctx, stage, force=stage in forced)
         o = outcomes[stage]
         ctx.reporter.log(

@@ -4,6 +4,8 @@ This is the one place where TOML is read. A pipeline file has a ``[pipeline]`` t
 family, seed, device) and one optional table per stage; every key of a stage table must be a
 field of that stage's config dataclass. Precedence: ``--set section.key=value`` options >
 pipeline file > dataclass defaults. ``[pipeline].seed`` is the seed of every stage.
+``[pipeline].dataset = "<key>"`` trains on a dataset already in the lake (one brought in with
+``pldmm lake import``) instead of running ``behavior`` and ``collect``.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ SECTIONS: dict[str, type] = {
     "adapt": AdaptConfig,
     "evaluate": EvaluateConfig,
 }
-PIPELINE_KEYS = {"name": str, "family": str, "seed": int, "device": str}
+PIPELINE_KEYS = {"name": str, "family": str, "seed": int, "device": str, "dataset": str}
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,7 @@ class PipelineSpec:
     family: str
     seed: int
     device: str
+    dataset: str | None  # key of an imported datasets artifact: replaces behavior + collect
     behavior: BehaviorConfig
     collect: CollectConfig
     model: MetaModelConfig
@@ -144,5 +147,6 @@ def spec_from_dict(
         family=head["family"],
         seed=seed,
         device=head.get("device", "cpu"),
+        dataset=head.get("dataset"),
         **configs,
     )

@@ -27,7 +27,7 @@ from lake.transitions import read_task, write_any
 from pldmm_offline.adaptation import PersonalizedModel, adapt
 from pldmm_offline.behavior import BehaviorPolicy, train_behavior
 from pldmm_offline.collection import collect_task, epsilon_of
-from pldmm_offline.data import Transitions
+from pldmm_offline.data import DataError, Transitions
 from pldmm_offline.evaluation import Summary, episode_returns, mpc_return, prediction_error
 from pldmm_offline.families import TaskFamily, get_family, task_label
 from pldmm_offline.model import MetaModel, MetaModelConfig
@@ -57,9 +57,13 @@ class StageContext:
         try:
             return self.lake.get(k.kind, k.key)
         except MissingArtifactError:
+            if k.inputs.get("stage") == "import":
+                hint = "bring it in with `pldmm lake import`"
+            else:
+                hint = f"run `pldmm {stage}` or `pldmm run` first"
             raise MissingArtifactError(
                 f"missing upstream artifact: stage {stage!r} ({k.kind}/{k.key}) is not in the "
-                f"lake; run `pldmm {stage}` or `pldmm run` first"
+                f"lake; {hint}"
             ) from None
 
 
@@ -171,15 +175,25 @@ def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
     }
 
 
-def load_split(ctx: StageContext, split: str) -> list[tuple[dict, Transitions]]:
-    """``(task entry, validated Transitions)`` of every task of ``split`` in the dataset."""
+def dataset_tasks(ctx: StageContext, split: str) -> list[dict]:
+    """The task entries (task_id, split, params, ...) of ``split`` in the dataset's tasks.json."""
     art = ctx.upstream("collect")
     tasks = json.loads(art.file("tasks.json").read_text())["tasks"]
+    return [t for t in tasks if t["split"] == split]
+
+
+def load_split(ctx: StageContext, split: str) -> list[tuple[dict, Transitions]]:
+    """``(task entry, validated Transitions)`` of every task of ``split`` in the dataset."""
+    path = ctx.upstream("collect").path
     out = []
-    for t in tasks:
-        if t["split"] == split:
-            cols, _ = read_task(art.path, t["task_id"])
+    for t in dataset_tasks(ctx, split):
+        cols, _ = read_task(path, t["task_id"])
+        try:
             out.append((t, Transitions(**cols).validate()))
+        except DataError as e:
+            raise DataError(f"task {t['task_id']!r}: {e}") from None
+    if not out:
+        raise DataError(f"the dataset has no {split} tasks")
     return out
 
 
@@ -276,7 +290,7 @@ def make_planner(ctx: StageContext, pm: PersonalizedModel, params: dict, seed: i
 def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
     cfg, fam = ctx.spec.evaluate, ctx.family
     models = load_personalized(ctx)
-    tasks = {tid: params for tid, split, params in task_ids(fam) if split == "test"}
+    tasks = {t["task_id"]: t["params"] for t in dataset_tasks(ctx, "test")}
     results = []
     with ctx.reporter.bar(f"evaluate: {len(tasks)} test tasks", len(tasks)) as bar:
         for i, (tid, params) in enumerate(tasks.items()):
@@ -321,7 +335,16 @@ def check_stage(name: str) -> str:
 
 def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcome:
     """Run ``stage`` unless its artifact is cached (or ``force``); commit it atomically."""
-    k = ctx.keys[check_stage(stage)]
+    check_stage(stage)
+    if stage not in ctx.keys:
+        raise PipelineError(
+            f"stage {stage!r} does not run in this pipeline: it trains on the imported dataset "
+            f"{ctx.spec.dataset}"
+        )
+    k = ctx.keys[stage]
+    if k.inputs.get("stage") == "import":
+        ctx.upstream(stage)  # an imported dataset is never rebuilt: it must be in the lake
+        return StageOutcome(stage, k.key, True, 0.0)
     if ctx.lake.exists(k.kind, k.key) and not force:
         return StageOutcome(stage, k.key, True, 0.0)
     for up in k.inputs["upstream"]:

@@ -23,6 +23,7 @@ import torch
 
 from .data import Transitions
 from .families import TaskFamily
+from .families.base import RewardFn
 from .model import MetaModel
 
 
@@ -94,6 +95,9 @@ class PersonalizedEnv(gym.Env):
     """A gymnasium env over a :class:`PersonalizedModel` with the family's known reward and
     termination functions (paper §4.3, "we encapsulate the model into a gym format").
 
+    ``reward_fn`` defaults to the family's shared reward; pass ``family.reward_fn_for(task)``
+    where the task's reward is known (the paper's setting, §5.1), or a learned reward.
+
     ``reset`` starts from one of the test trajectories' first states, chosen uniformly. The
     spaces are the real env's; predictions are not clipped to the observation bounds.
     """
@@ -108,9 +112,11 @@ class PersonalizedEnv(gym.Env):
         action_space: gym.Space,
         member: Literal["mean", "sample"] = "mean",
         max_episode_steps: int | None = None,
+        reward_fn: RewardFn | None = None,
     ) -> None:
         self.pm = personalized
         self.family = family
+        self.reward_fn = reward_fn or family.reward_fn
         self.observation_space = observation_space
         self.action_space = action_space
         self.member = member
@@ -136,7 +142,7 @@ class PersonalizedEnv(gym.Env):
         else:
             k = int(self.np_random.integers(self.pm.num_members))
             nxt = self.pm.model.next_obs(self.pm.z[k : k + 1], obs, a[None]).detach()[0]
-        reward = float(self.family.reward_fn(obs, a[None], nxt[None])[0])
+        reward = float(self.reward_fn(obs, a[None], nxt[None])[0])
         terminated = bool(self.family.termination_fn(obs, a[None], nxt[None])[0])
         self._t += 1
         truncated = self._t >= self.max_episode_steps

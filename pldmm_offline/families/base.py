@@ -145,3 +145,18 @@ def list_families() -> Sequence[TaskFamily]:
 def task_label(family: TaskFamily, task: Params) -> str:
     """A short human-readable label such as ``force=7.5``."""
     return ",".join(f"{p}={float(task[p]):g}" for p in family.params)
+
+
+PLUGIN_GROUP = "pldmm.families"
+
+
+def load_plugin_families() -> list[str]:
+    """Import every module in the ``pldmm.families`` entry-point group (which registers its
+    families); return the names of the entry points loaded. Safe to call more than once."""
+    from importlib.metadata import entry_points
+
+    loaded = []
+    for ep in entry_points(group=PLUGIN_GROUP):
+        ep.load()
+        loaded.append(ep.name)
+    return loaded

@@ -1,0 +1,159 @@
+"""Sharing datasets: export lake datasets as Minari or Parquet, import them back.
+
+An imported dataset becomes a ``datasets`` artifact whose key is a hash of its content, so
+importing the same data twice is a cache hit; a pipeline trains on it with
+``[pipeline] dataset = "<key>"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from lake.errors import LakeError
+from lake.minari_io import check_dataset_id, export_task, read_dataset
+from lake.store import SCHEMA_VERSION, Lake
+from lake.transitions import COLUMNS, read_task, write_task
+from pldmm_offline.data import DataError, Transitions
+from pldmm_offline.families import family_of_gym_id, get_family
+
+from .cache import KEY_LENGTH, canonical_json
+from .errors import PipelineError
+
+
+def _tasks(lake: Lake, key: str):
+    art = lake.find(key)
+    if art.kind != "datasets":
+        raise PipelineError(f"{art.kind}/{art.key} is not a dataset; export takes a dataset key")
+    doc = json.loads(art.file("tasks.json").read_text())
+    return art, doc
+
+
+def minari_id(family: str, quality: str, task_id: str, version: int = 0) -> str:
+    return f"pldmm/{family}-{quality}-{task_id}-v{version}"
+
+
+def export_minari(lake: Lake, key: str, out: Path, data_format: str = "hdf5") -> list[str]:
+    """One Minari dataset per task under the Minari root ``out``; returns the dataset ids."""
+    art, doc = _tasks(lake, key)
+    prov = doc["provenance"]
+    family = get_family(prov["family"])
+    if family.gym_id is None:
+        raise PipelineError(f"family {family.name!r} has no gymnasium id; Minari needs an env spec")
+    ids = []
+    for t in doc["tasks"]:
+        cols, meta = read_task(art.path, t["task_id"])
+        spec = dataclasses.replace(gym.spec(family.gym_id), kwargs=dict(t["params"]))
+        dataset_id = minari_id(family.name, prov.get("quality", "data"), t["task_id"])
+        export_task(cols, {**meta, "split": t["split"]}, dataset_id, spec, out, data_format)
+        ids.append(dataset_id)
+    return ids
+
+
+def export_parquet(lake: Lake, key: str, out: Path) -> Path:
+    """A plain copy of the dataset's hive-partitioned Parquet tree and tasks.json."""
+    art, _ = _tasks(lake, key)
+    target = Path(out) / art.key
+    if target.exists():
+        raise LakeError(f"{target} already exists")
+    if list(art.path.rglob("*.h5")):
+        raise PipelineError("this dataset is stored as HDF5; export it with --format minari")
+    shutil.copytree(art.path, target, ignore=shutil.ignore_patterns("_manifest.json"))
+    return target
+
+
+def _digest(cols: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in COLUMNS:
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(cols[name]).tobytes())
+    return h.hexdigest()
+
+
+def _commit_import(
+    lake: Lake, family_name: str, tasks: list[tuple[dict, dict]], source: dict
+) -> str:
+    """Validate and commit ``[(entry, cols)]`` as a datasets artifact keyed by content."""
+    family = get_family(family_name)
+    entries = []
+    for entry, cols in tasks:
+        try:
+            Transitions(**cols).validate()
+        except DataError as e:
+            raise DataError(f"task {entry['task_id']!r}: {e}") from None
+        entries.append(
+            {**entry, "in_range": family.in_range(entry["params"]), "digest": _digest(cols)}
+        )
+    splits = {e["split"] for e in entries}
+    if not {"train", "test"} <= splits:
+        raise PipelineError("an imported dataset needs at least one train and one test task")
+    content = {"family": family_name, "tasks": entries, "schema_version": SCHEMA_VERSION}
+    key = hashlib.sha256(canonical_json(content).encode()).hexdigest()[:KEY_LENGTH]
+    if lake.exists("datasets", key):
+        return key
+    provenance = {"family": family_name, "imported_from": source, "schema_version": SCHEMA_VERSION}
+    inputs = {"stage": "import", "config": {"family": family_name}, "upstream": {}, **content}
+    with lake.commit("datasets", key, inputs) as w:
+        for entry, cols in tasks:
+            meta = {
+                **provenance,
+                "task_id": entry["task_id"],
+                "split": entry["split"],
+                "params": entry["params"],
+            }
+            write_task(w.path, entry["task_id"], cols, meta)
+            w.row_counts[entry["task_id"]] = int(len(cols["obs"]))
+        rows = [
+            {k: e[k] for k in ("task_id", "split", "params", "in_range")}
+            | {"transitions": int(len(c["obs"])), "episodes": int(len(np.unique(c["episode"])))}
+            for e, (_, c) in zip(entries, tasks, strict=True)
+        ]
+        w.file("tasks.json").write_text(
+            json.dumps({"provenance": provenance, "tasks": rows}, indent=2)
+        )
+    return key
+
+
+def import_minari(lake: Lake, root: Path, train: Sequence[str], test: Sequence[str]) -> str:
+    """Minari datasets under ``root`` -> one lake dataset (train and test tasks); its key.
+
+    The family is found from each dataset's env spec id, the task parameters from its keyword
+    arguments, so a dataset recorded by minari's own DataCollector around one of our family
+    envs imports as well as one we exported.
+    """
+    tasks, families = [], set()
+    for split, ids in (("train", train), ("test", test)):
+        for i, dataset_id in enumerate(ids):
+            check_dataset_id(dataset_id)
+            cols, meta, env_spec = read_dataset(dataset_id, root)
+            if env_spec is None:
+                raise LakeError(f"Minari dataset {dataset_id!r} has no env spec to name its family")
+            family = family_of_gym_id(env_spec.id)
+            params = {p: float(env_spec.kwargs.get(p, family.nominal[p])) for p in family.params}
+            families.add(family.name)
+            tasks.append(({"task_id": f"{split}-{i:02d}", "split": split, "params": params}, cols))
+    if len(families) != 1:
+        raise PipelineError(
+            f"the datasets mix families {sorted(families)}; import one family at a time"
+        )
+    return _commit_import(lake, families.pop(), tasks, {"minari": list(train) + list(test)})
+
+
+def import_parquet(lake: Lake, folder: Path) -> str:
+    """A folder in the lake's dataset layout (tasks.json + transitions/task=*/) -> its key."""
+    folder = Path(folder)
+    try:
+        doc = json.loads((folder / "tasks.json").read_text())
+        family = doc["provenance"]["family"]
+        entries = [{k: t[k] for k in ("task_id", "split", "params")} for t in doc["tasks"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise LakeError(f"{folder} is not an exported pldmm dataset (tasks.json: {e})") from None
+    tasks = [(e, read_task(folder, e["task_id"])[0]) for e in entries]
+    return _commit_import(lake, family, tasks, {"parquet": folder.name})
