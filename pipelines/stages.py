@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -143,15 +144,26 @@ def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
     }
     tasks, next_episode = [], 0
     all_tasks = task_ids(fam)
+    units = ctx.lake.work_dir(ctx.keys["collect"].kind, ctx.keys["collect"].key)
     with ctx.reporter.bar(
         f"collect: {cfg.quality} in {len(all_tasks)} tasks", len(all_tasks)
     ) as bar:
         for i, (task_id, split, params) in enumerate(all_tasks):
             n = cfg.train_trajectories if split == "train" else cfg.test_trajectories
-            data = collect_task(fam, params, policy, n, eps, _seed(cfg.seed, i), next_episode)
+            # each task is a unit of work, kept until the commit: a killed job resumes at the
+            # first missing task
+            unit = units / task_id
+            if unit.is_dir():
+                data = Transitions(**read_task(unit, task_id)[0])
+            else:
+                data = collect_task(fam, params, policy, n, eps, _seed(cfg.seed, i), next_episode)
+                meta = {**provenance, "task_id": task_id, "split": split, "params": params}
+                tmp = units / f".tmp-{task_id}"
+                shutil.rmtree(tmp, ignore_errors=True)
+                write_any(tmp, task_id, vars(data), meta, cfg.format)
+                os.rename(tmp, unit)
             next_episode += n
-            meta = {**provenance, "task_id": task_id, "split": split, "params": params}
-            write_any(w.path, task_id, vars(data), meta, cfg.format)
+            shutil.copytree(unit / "transitions", w.path / "transitions", dirs_exist_ok=True)
             returns = np.bincount(np.unique(data.episode, return_inverse=True)[1], data.reward)
             tasks.append(
                 {
