@@ -58,14 +58,19 @@ def export_minari(lake: Lake, key: str, out: Path, data_format: str = "hdf5") ->
 
 
 def export_parquet(lake: Lake, key: str, out: Path) -> Path:
-    """A plain copy of the dataset's hive-partitioned Parquet tree and tasks.json."""
-    art, _ = _tasks(lake, key)
+    """The dataset as a plain hive-partitioned Parquet tree plus tasks.json under ``out/<key>``
+    (HDF5 partitions are converted)."""
+    art, doc = _tasks(lake, key)
     target = Path(out) / art.key
     if target.exists():
         raise LakeError(f"{target} already exists")
-    if list(art.path.rglob("*.h5")):
-        raise PipelineError("this dataset is stored as HDF5; export it with --format minari")
-    shutil.copytree(art.path, target, ignore=shutil.ignore_patterns("_manifest.json"))
+    staging = Path(out) / f".tmp-{art.key}"
+    shutil.rmtree(staging, ignore_errors=True)
+    for t in doc["tasks"]:
+        cols, meta = read_task(art.path, t["task_id"])
+        write_task(staging, t["task_id"], cols, meta)
+    shutil.copy2(art.file("tasks.json"), staging / "tasks.json")
+    staging.rename(target)
     return target
 
 

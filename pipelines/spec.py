@@ -16,8 +16,15 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
+
 from pldmm_offline.adaptation import AdaptConfig
-from pldmm_offline.behavior import BehaviorConfig
+from pldmm_offline.behavior import (
+    ALGORITHMS,
+    BehaviorConfig,
+    default_algo,
+    default_hyperparams,
+)
 from pldmm_offline.collection import QUALITIES, CollectConfig
 from pldmm_offline.evaluation import EvaluateConfig
 from pldmm_offline.families import get_family
@@ -88,6 +95,21 @@ def _build(section: str, cls: type, table: dict, seed: int):
         raise PipelineError(f"[{section}]: {e}") from None
 
 
+def resolve_behavior(cfg: BehaviorConfig, family_name: str) -> BehaviorConfig:
+    """Fill in ``algo = "auto"`` and the default hyperparameters of (algo, family)."""
+    family = get_family(family_name)
+    env = family.env(family.nominal)
+    discrete = isinstance(env.action_space, gym.spaces.Discrete)
+    env.close()
+    algo = default_algo(discrete) if cfg.algo == "auto" else cfg.algo
+    if algo not in ALGORITHMS:
+        raise PipelineError(f"[behavior].algo {algo!r} is not one of auto, {', '.join(ALGORITHMS)}")
+    if algo == "dqn" and not discrete:
+        raise PipelineError(f"[behavior].algo dqn needs discrete actions; {family_name} has a box")
+    hyper = {**default_hyperparams(algo, family_name), **cfg.hyperparams}
+    return dataclasses.replace(cfg, algo=algo, hyperparams=hyper)
+
+
 def parse_override(text: str) -> tuple[str, str, object]:
     """``section.key=value`` -> (section, key, TOML-parsed value; a bare word is a string)."""
     if "=" not in text or "." not in text.split("=", 1)[0]:
@@ -138,6 +160,7 @@ def spec_from_dict(
     get_family(head["family"])  # raises UnknownFamilyError
     seed = head.get("seed", 0)
     configs = {s: _build(s, cls, doc.get(s, {}), seed) for s, cls in SECTIONS.items()}
+    configs["behavior"] = resolve_behavior(configs["behavior"], head["family"])
     if configs["collect"].quality not in QUALITIES:
         raise PipelineError(
             f"[collect].quality {configs['collect'].quality!r} is not one of {sorted(QUALITIES)}"

@@ -307,10 +307,19 @@ def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
     with ctx.reporter.bar(f"evaluate: {len(tasks)} test tasks", len(tasks)) as bar:
         for i, (tid, params) in enumerate(tasks.items()):
             pm = models[tid]
-            pe = prediction_error(fam, params, pm, cfg.prediction_repeats, _seed(cfg.seed, i, 0))
+            steps = cfg.max_episode_steps or None
+            pe = prediction_error(
+                fam, params, pm, cfg.prediction_repeats, _seed(cfg.seed, i, 0), steps
+            )
             planner = make_planner(ctx, pm, params, _seed(cfg.seed, i, 1))
             ret, per_repeat = mpc_return(
-                fam, params, planner.act, cfg.mpc_episodes, cfg.mpc_repeats, _seed(cfg.seed, i, 2)
+                fam,
+                params,
+                planner.act,
+                cfg.mpc_episodes,
+                cfg.mpc_repeats,
+                _seed(cfg.seed, i, 2),
+                steps,
             )
             results.append(
                 {

@@ -34,14 +34,54 @@ DQN_CARTPOLE = {
 }
 
 
+# RL-Zoo's tuned DQN settings for MountainCar-v0.
+DQN_MOUNTAINCAR = {
+    "learning_rate": 4e-3,
+    "batch_size": 128,
+    "buffer_size": 10_000,
+    "learning_starts": 1000,
+    "gamma": 0.98,
+    "target_update_interval": 600,
+    "train_freq": 16,
+    "gradient_steps": 8,
+    "exploration_fraction": 0.2,
+    "exploration_final_eps": 0.07,
+    "policy_kwargs": {"net_arch": [256, 256]},
+}
+# SAC with SB3's defaults but an earlier start, so laptop budgets learn something.
+SAC_DEFAULT = {"learning_starts": 1000}
+
+
+def default_algo(discrete: bool) -> str:
+    """DQN for discrete actions (as in the paper, B.1.5); SAC for continuous ones (the paper
+    uses PPO; SAC reaches useful returns in far fewer environment steps on a CPU)."""
+    return "dqn" if discrete else "sac"
+
+
+def default_hyperparams(algo: str, family: str) -> dict:
+    """Tuned settings where we have them, keyed by algorithm and family."""
+    if algo == "dqn" and family.startswith("cartpole"):
+        return dict(DQN_CARTPOLE)
+    if algo == "dqn" and family.startswith("mountaincar"):
+        return dict(DQN_MOUNTAINCAR)
+    if algo == "sac":
+        return dict(SAC_DEFAULT)
+    return {}
+
+
 @dataclass(frozen=True)
 class BehaviorConfig:
-    """How the behavior policy is trained (B.1.5)."""
+    """How the behavior policy is trained (B.1.5).
 
-    algo: str = "dqn"  # dqn | ppo | sac; DQN for the discrete families as in the paper
+    ``algo = "auto"`` and ``hyperparams`` are resolved when a pipeline is read: the algorithm
+    by the action space (:func:`default_algo`), the hyperparameters as
+    :func:`default_hyperparams` updated with the ones given.
+    """
+
+    algo: str = "auto"  # auto | dqn | ppo | sac
     timesteps: int = 50_000  # environment steps of online training
     eval_episodes: int = 20  # episodes used to measure the return it reached
-    hyperparams: dict = field(default_factory=lambda: dict(DQN_CARTPOLE))
+    hyperparams: dict = field(default_factory=dict)  # SB3 keyword arguments
     seed: int = 0
 
     def to_dict(self) -> dict:

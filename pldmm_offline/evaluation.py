@@ -28,6 +28,7 @@ class EvaluateConfig:
     elites: int = 50  # CEM only (continuous actions)
     iterations: int = 5  # CEM only
     smoothing: float = 0.1  # CEM only
+    max_episode_steps: int = 0  # 0: the family's horizon; quick pipelines may shorten it
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -72,6 +73,7 @@ def prediction_error(
     personalized: PersonalizedModel,
     repeats: int,
     seed: int,
+    max_episode_steps: int | None = None,
 ) -> PredictionError:
     """§5.3: the personalized model and the real env rolled out side by side.
 
@@ -81,7 +83,7 @@ def prediction_error(
     dimensions between predicted and true next state is accumulated until the real episode
     terminates or is truncated.
     """
-    envs = [family.env(task) for _ in range(repeats)]
+    envs = [family.env(task, max_episode_steps) for _ in range(repeats)]
     seeds = np.random.SeedSequence(seed).generate_state(repeats)
     for i, env in enumerate(envs):
         env.action_space.seed(int(seeds[i]))
@@ -114,12 +116,13 @@ def episode_returns(
     act: Callable[[torch.Tensor], torch.Tensor],
     episodes: int,
     seed: int,
+    max_episode_steps: int | None = None,
 ) -> np.ndarray:
     """Returns of ``episodes`` real episodes run in parallel under the batched policy ``act``.
 
     ``act`` maps observations (E, S) of the still-running episodes to actions (E[, A]).
     """
-    envs = [family.env(task) for _ in range(episodes)]
+    envs = [family.env(task, max_episode_steps) for _ in range(episodes)]
     obs = _reset_all(envs, np.random.SeedSequence(seed).generate_state(episodes))
     active = np.ones(episodes, bool)
     returns = np.zeros(episodes)
@@ -144,12 +147,13 @@ def mpc_return(
     episodes: int,
     repeats: int,
     seed: int,
+    max_episode_steps: int | None = None,
 ) -> tuple[Summary, np.ndarray]:
     """§5.4: the average return over ``episodes`` episodes, repeated ``repeats`` times.
 
     All ``episodes × repeats`` episodes run in parallel. Returns the mean and std over repeats of
     the per-repeat average, and the raw returns (repeats, episodes).
     """
-    returns = episode_returns(family, task, act, episodes * repeats, seed)
+    returns = episode_returns(family, task, act, episodes * repeats, seed, max_episode_steps)
     per_repeat = returns.reshape(repeats, episodes)
     return Summary.of(per_repeat.mean(axis=1)), per_repeat

@@ -105,3 +105,30 @@ def test_a_folder_that_is_not_a_lake_is_refused(tmp_path, tiny_doc):
     r = runner.invoke(app, ["run", pipe, "--lake", str(tmp_path / "home")])
     assert r.exit_code == 2 and "is not a lake" in r.stderr
     assert [p.name for p in (tmp_path / "home").iterdir()] == ["notes.txt"]
+
+
+def test_behavior_algo_is_resolved_by_the_action_space(tmp_path, tiny_doc):
+    from pipelines.spec import spec_from_dict
+
+    assert spec_from_dict(tiny_doc).behavior.algo == "dqn"
+    doc = {"pipeline": {"family": "point_robot"}}
+    spec = spec_from_dict(doc)
+    assert spec.behavior.algo == "sac" and spec.behavior.hyperparams["learning_starts"] == 1000
+    doc["behavior"] = {"algo": "dqn"}
+    pipe = write_pipeline(tmp_path / "bad.toml", doc)
+    r = runner.invoke(app, ["run", pipe, "--lake", str(tmp_path / "lake")])
+    assert r.exit_code == 2 and "dqn needs discrete actions" in r.stderr
+
+
+def test_every_pipeline_file_parses():
+    from pathlib import Path
+
+    from pipelines.spec import load_spec
+
+    files = sorted(Path(__file__).resolve().parents[1].joinpath("pipelines").glob("*.toml"))
+    names = {f.stem for f in files}
+    for setting in ("mountaincar_gravity", "cartpole_force", "halfcheetah_mass", "hopper_param"):
+        assert {setting, f"{setting}_quick"} <= names
+    for f in files:
+        spec = load_spec(f)
+        assert spec.family in f.stem or f.stem == "quickstart"

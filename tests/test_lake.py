@@ -28,7 +28,8 @@ def lake_copy(tiny_run, tmp_path):
 
 
 def _dataset(lake):
-    return lake.list("datasets")[0]
+    """The tiny pipeline's Parquet dataset (other tests add more datasets to the lake)."""
+    return next(a for a in lake.list("datasets") if not list(a.path.rglob("*.h5")))
 
 
 def test_verify_catches_a_flipped_byte(lake_copy):

@@ -28,7 +28,8 @@ def minari_root(tmp_path, monkeypatch):
 
 
 def _dataset(lake):
-    return lake.list("datasets")[0]
+    """The tiny pipeline's Parquet dataset (other tests add more datasets to the lake)."""
+    return next(a for a in lake.list("datasets") if not list(a.path.rglob("*.h5")))
 
 
 def test_minari_round_trip_value_for_value(tiny_run, minari_root):

@@ -87,12 +87,18 @@ class TaskFamily:
         """True when every parameter of ``task`` lies in the training range."""
         return all(lo <= float(task[p]) <= hi for p, (lo, hi) in self.train_range.items())
 
-    def env(self, task: Params) -> gym.Env:
-        """A gymnasium env for ``task`` (a mapping of every parameter to its value)."""
+    def env(self, task: Params, max_episode_steps: int | None = None) -> gym.Env:
+        """A gymnasium env for ``task`` (a mapping of every parameter to its value).
+
+        ``max_episode_steps`` shortens the family's horizon (quick budgets); it cannot extend it.
+        """
         missing = [p for p in self.params if p not in task]
         if missing:
             raise ValueError(f"family {self.name!r}: task {dict(task)} lacks parameters {missing}")
-        return self.make_env(**{p: float(task[p]) for p in self.params})
+        env = self.make_env(**{p: float(task[p]) for p in self.params})
+        if max_episode_steps and max_episode_steps < self.max_episode_steps:
+            env = gym.wrappers.TimeLimit(env, max_episode_steps=max_episode_steps)
+        return env
 
 
 _REGISTRY: dict[str, TaskFamily] = {}
