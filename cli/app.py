@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Annotated
 
+import gymnasium as gym
+import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -25,8 +27,15 @@ from pipelines.runner import run_pipeline
 from pipelines.sharing import export_minari, export_parquet, import_minari, import_parquet
 from pipelines.spec import load_spec
 from pipelines.stages import check_stage, make_context, run_stage
+from pldmm_offline.bench import mpc_benchmark, paper_model, train_benchmark
 from pldmm_offline.data import DataError
-from pldmm_offline.families import UnknownFamilyError, list_families, load_plugin_families
+from pldmm_offline.families import (
+    UnknownFamilyError,
+    get_family,
+    list_families,
+    load_plugin_families,
+)
+from pldmm_offline.planning import CEMConfig
 
 DEFAULT_LAKE = "lake-data"
 BAD_INPUT = (PipelineError, LakeError, UnknownFamilyError, DataError)
@@ -40,6 +49,10 @@ app = typer.Typer(
 )
 lake_app = typer.Typer(help="Inspect the lake.", no_args_is_help=True)
 app.add_typer(lake_app, name="lake")
+bench_app = typer.Typer(
+    help="Benchmarks of the hot loops (numbers for notes, not tests).", no_args_is_help=True
+)
+app.add_typer(bench_app, name="bench")
 out = Console()
 
 LakeOpt = Annotated[
@@ -333,6 +346,70 @@ def lake_import(
     else:
         raise PipelineError("give --parquet DIR, or --minari-root DIR with --train and --test ids")
     typer.echo(key)
+
+
+def _bench_shapes(setting: str):
+    family = get_family(setting)
+    env = family.env(family.nominal)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    space = env.action_space
+    env.close()
+    return obs_dim, space
+
+
+SettingOpt = Annotated[str, typer.Option("--setting", help="A family name, e.g. halfcheetah_mass.")]
+
+
+@bench_app.command("train")
+@guarded
+def bench_train(
+    setting: SettingOpt = "halfcheetah_mass",
+    steps: Annotated[int, typer.Option(help="Timed steps of the fast path.")] = 100,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Meta-model training steps/s at the paper's configuration for SETTING (Table 7/8), and
+    the naive reference (contexts encoded per target transition) in the same run."""
+    obs_dim, space = _bench_shapes(setting)
+    if not isinstance(space, gym.spaces.Box):
+        raise PipelineError("bench train uses continuous actions; pick a MuJoCo setting")
+    result = {
+        "setting": setting,
+        **train_benchmark(obs_dim, space.shape[0], paper_model(setting), steps=steps),
+    }
+    _print_bench(result, as_json)
+
+
+@bench_app.command("mpc")
+@guarded
+def bench_mpc(
+    setting: SettingOpt = "halfcheetah_mass",
+    episodes: Annotated[int, typer.Option(help="Parallel episodes planned at once.")] = 1,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """CEM planning cost per action at CaDM/PerSim settings (h 30, 200 candidates, 50 elites,
+    5 iterations) over K = 5 members, against this machine's fp32 matmul rate."""
+    obs_dim, space = _bench_shapes(setting)
+    if not isinstance(space, gym.spaces.Box):
+        raise PipelineError("bench mpc measures CEM; pick a setting with continuous actions")
+    result = {
+        "setting": setting,
+        **mpc_benchmark(
+            obs_dim, space.shape[0], paper_model(setting), CEMConfig(), episodes=episodes
+        ),
+    }
+    _print_bench(result, as_json)
+
+
+def _print_bench(result: dict, as_json: bool) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(result, indent=2) + "\n")
+        return
+    table = Table(title=f"bench {result['setting']}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k, v in result.items():
+        table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
+    out.print(table)
 
 
 def main() -> None:

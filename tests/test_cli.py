@@ -132,3 +132,16 @@ def test_every_pipeline_file_parses():
     for f in files:
         spec = load_spec(f)
         assert spec.family in f.stem or f.stem == "quickstart"
+
+
+def test_bench_commands_print_their_json_fields():
+    train = runner.invoke(
+        app, ["bench", "train", "--setting", "point_robot", "--steps", "5", "--json"]
+    )
+    assert train.exit_code == 0, train.output
+    doc = json.loads(train.stdout)
+    assert (
+        doc["steps_per_s"] > 0 and doc["ratio"] == doc["steps_per_s"] / doc["reference_steps_per_s"]
+    )
+    r = runner.invoke(app, ["bench", "mpc", "--setting", "cartpole_force"])
+    assert r.exit_code == 2 and "continuous actions" in r.stderr
