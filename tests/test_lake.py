@@ -134,3 +134,38 @@ def test_hdf5_holds_the_same_content_as_parquet(tiny_run, tiny_doc, tmp_path):
     for (_, a), (_, b) in zip(parquet, hdf5, strict=True):
         for name in ("obs", "action", "next_obs", "reward", "terminated", "episode", "step"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def _commit_slowly(root, tag, barrier):
+    import time
+
+    lake = Lake(root)
+    with lake.commit("evals", "ef" * 12, {}) as w:
+        w.file("who").write_text(tag)
+        barrier.wait()  # both processes hold a finished temporary folder
+        time.sleep(0.05)
+
+
+def test_two_processes_commit_one_key_one_wins(tmp_path):
+    import multiprocessing as mp
+
+    Lake(tmp_path / "lake")
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(2)
+    procs = [ctx.Process(target=_commit_slowly, args=(tmp_path / "lake", t, barrier)) for t in "ab"]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    assert [p.exitcode for p in procs] == [0, 0]
+    lake = Lake(tmp_path / "lake")
+    assert lake.get("evals", "ef" * 12).file("who").read_text() in {"a", "b"}
+    assert lake.verify() == [] and lake.garbage() == []
+
+
+def test_keys_cannot_escape_the_lake(tiny_run):
+    lake, _, _ = tiny_run
+    r = runner.invoke(app, ["lake", "show", "../../etc", "--lake", str(lake.root)])
+    assert r.exit_code == 2 and "bad artifact key" in r.stderr
+    with pytest.raises(LakeError, match="bad artifact key"):
+        lake.path("models", "../x")
