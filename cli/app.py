@@ -93,16 +93,19 @@ def _fmt(s: dict) -> str:
 
 def print_results(results: list[dict]) -> None:
     table = Table(title="PLDMM on the test dynamics")
-    for col in ("param", "range", "prediction error", "per-step error", "MPC return"):
+    has_ppo = any("ppo_return" in r for r in results)
+    cols = ["param", "range", "prediction error", "per-step error", "MPC return"]
+    for col in cols + (["PPO return"] if has_ppo else []):
         table.add_column(col, justify="right")
     for r in results:
-        table.add_row(
+        row = [
             f"{r['param']:g}",
             "inside" if r["in_range"] else "outside",
             _fmt(r["prediction_error"]),
             _fmt(r["prediction_error_per_step"]),
             _fmt(r["mpc_return"]),
-        )
+        ]
+        table.add_row(*row, *([_fmt(r["ppo_return"])] if has_ppo else []))
     out.print(table)
 
 
@@ -169,6 +172,7 @@ for _stage, _doc in {
     "train": "Train the meta-model (encoder, decoder, reward model); resumes from checkpoints.",
     "adapt": "Infer K fixed latents per test task from its K test trajectories.",
     "evaluate": "Prediction error (§5.3) and MPC return (§5.4) on every test task.",
+    "ppo": "Train PPO inside each test task's personalized model; evaluate it in the true env.",
 }.items():
     _stage_command(_stage, _doc)
 

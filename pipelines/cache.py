@@ -21,7 +21,7 @@ from .spec import PipelineSpec
 KEY_LENGTH = 24  # hex digits kept in folder names (96 bits)
 
 # Bump a stage's version when its code changes what it writes.
-STAGE_VERSIONS = {"behavior": 1, "collect": 1, "train": 1, "adapt": 1, "evaluate": 1}
+STAGE_VERSIONS = {"behavior": 1, "collect": 1, "train": 1, "adapt": 1, "evaluate": 1, "ppo": 1}
 STAGES = tuple(STAGE_VERSIONS)
 KINDS = {
     "behavior": "policies",
@@ -29,6 +29,7 @@ KINDS = {
     "train": "models",
     "adapt": "adapted",
     "evaluate": "evals",
+    "ppo": "policies",
 }
 _LIBS = {
     "behavior": ("torch", "stable-baselines3", "gymnasium"),
@@ -36,6 +37,7 @@ _LIBS = {
     "train": ("torch", "numpy"),
     "adapt": ("torch",),
     "evaluate": ("torch", "gymnasium", "numpy"),
+    "ppo": ("torch", "stable-baselines3", "gymnasium", "numpy"),
 }
 
 
@@ -92,4 +94,6 @@ def plan(spec: PipelineSpec) -> dict[str, StageKey]:
     keys["evaluate"] = stage_key(
         "evaluate", {**fam, **spec.evaluate.to_dict()}, {"adapt": keys["adapt"].key}
     )
+    if spec.ppo is not None:
+        keys["ppo"] = stage_key("ppo", {**fam, **spec.ppo.to_dict()}, {"adapt": keys["adapt"].key})
     return keys

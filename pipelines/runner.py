@@ -33,6 +33,7 @@ class RunResult:
                     "prediction_error": r["prediction_error"],
                     "prediction_error_per_step": r["prediction_error_per_step"],
                     "mpc_return": r["mpc_return"],
+                    **({"ppo_return": r["ppo_return"]} if "ppo_return" in r else {}),
                 }
                 for r in self.results
             ],
@@ -53,5 +54,10 @@ def run_pipeline(
             f"[{stage}] {'cached' if o.cached else f'done in {o.seconds:.1f}s'} ({o.key})"
         )
     k = ctx.keys["evaluate"]
-    results = lake.get(k.kind, k.key).metrics["results"]
+    results = [dict(r) for r in lake.get(k.kind, k.key).metrics["results"]]
+    if "ppo" in ctx.keys:  # result rows gain the policy's return in the true env
+        k = ctx.keys["ppo"]
+        ppo = {r["task_id"]: r["ppo_return"] for r in lake.get(k.kind, k.key).metrics["results"]}
+        for r in results:
+            r["ppo_return"] = ppo[r["task_id"]]
     return RunResult(outcomes, results)

@@ -29,6 +29,7 @@ from pldmm_offline.collection import QUALITIES, CollectConfig
 from pldmm_offline.evaluation import EvaluateConfig
 from pldmm_offline.families import get_family
 from pldmm_offline.model import MetaModelConfig
+from pldmm_offline.ppo import PPOConfig
 from pldmm_offline.training import TrainConfig
 
 from .errors import PipelineError
@@ -41,6 +42,7 @@ SECTIONS: dict[str, type] = {
     "adapt": AdaptConfig,
     "evaluate": EvaluateConfig,
 }
+OPTIONAL_SECTIONS: dict[str, type] = {"ppo": PPOConfig}  # a stage runs when its table is given
 PIPELINE_KEYS = {"name": str, "family": str, "seed": int, "device": str, "dataset": str}
 
 
@@ -57,6 +59,7 @@ class PipelineSpec:
     train: TrainConfig
     adapt: AdaptConfig
     evaluate: EvaluateConfig
+    ppo: PPOConfig | None = None
 
 
 def _coerce(where: str, value, annotation):
@@ -144,9 +147,10 @@ def spec_from_dict(
     for text in overrides:
         section, key, value = parse_override(text)
         doc.setdefault(section, {})[key] = value
-    unknown = sorted(set(doc) - set(SECTIONS) - {"pipeline"})
+    unknown = sorted(set(doc) - set(SECTIONS) - set(OPTIONAL_SECTIONS) - {"pipeline"})
     if unknown:
-        raise PipelineError(f"unknown sections {unknown} (known: pipeline, {', '.join(SECTIONS)})")
+        known = ", ".join([*SECTIONS, *OPTIONAL_SECTIONS])
+        raise PipelineError(f"unknown sections {unknown} (known: pipeline, {known})")
     for section, table in doc.items():
         if not isinstance(table, dict):
             raise PipelineError(f"{section!r} must be a table ([{section}])")
@@ -160,6 +164,9 @@ def spec_from_dict(
     get_family(head["family"])  # raises UnknownFamilyError
     seed = head.get("seed", 0)
     configs = {s: _build(s, cls, doc.get(s, {}), seed) for s, cls in SECTIONS.items()}
+    configs.update(
+        {s: _build(s, cls, doc[s], seed) for s, cls in OPTIONAL_SECTIONS.items() if s in doc}
+    )
     configs["behavior"] = resolve_behavior(configs["behavior"], head["family"])
     if configs["collect"].quality not in QUALITIES:
         raise PipelineError(

@@ -9,6 +9,7 @@ atomic commit of :class:`lake.store.Lake`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -33,6 +34,7 @@ from pldmm_offline.evaluation import Summary, episode_returns, mpc_return, predi
 from pldmm_offline.families import TaskFamily, get_family, task_label
 from pldmm_offline.model import MetaModel, MetaModelConfig
 from pldmm_offline.planning import CEMConfig, CEMPlanner, RandomShootingConfig, RandomShootingMPC
+from pldmm_offline.ppo import policy_act, train_ppo_in_model
 from pldmm_offline.training import Trainer, build_model
 
 from .cache import STAGES, StageKey, plan
@@ -338,12 +340,47 @@ def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
     w.metrics = {"results": results}
 
 
+# ----- ppo --------------------------------------------------------------------------------
+def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
+    """PPO inside each test task's personalized model, evaluated in the true test env (§5.4)."""
+    cfg, fam = ctx.spec.ppo, ctx.family
+    models = load_personalized(ctx)
+    tasks = dataset_tasks(ctx, "test")
+    results = []
+    for i, t in enumerate(tasks):
+        tid, params = t["task_id"], t["params"]
+        run_cfg = dataclasses.replace(cfg, seed=_seed(cfg.seed, i))
+        with ctx.reporter.bar(f"ppo: {tid} in the model", cfg.timesteps) as bar:
+            agent, curve = train_ppo_in_model(models[tid], fam, params, run_cfg, bar.update)
+        torch.save(agent.policy.state_dict(), w.file(f"ppo-{tid}.pt"))
+        ret, per_repeat = mpc_return(
+            fam,
+            params,
+            policy_act(agent),
+            cfg.eval_episodes,
+            cfg.eval_repeats,
+            _seed(cfg.seed, i, 2),
+        )
+        results.append(
+            {
+                "task_id": tid,
+                "params": params,
+                "ppo_return": ret.to_dict(),
+                "ppo_returns": per_repeat.tolist(),
+                "learning_curve": curve,
+            }
+        )
+    w.file("results.json").write_text(json.dumps(results, indent=2))
+    w.metrics = {"results": [{k: r[k] for k in ("task_id", "ppo_return")} for r in results]}
+
+
 STAGE_FUNCTIONS: dict[str, Callable[[StageContext, ArtifactWriter], None]] = {
     "behavior": stage_behavior,
     "collect": stage_collect,
     "train": stage_train,
     "adapt": stage_adapt,
     "evaluate": stage_evaluate,
+    "ppo": stage_ppo,
 }
 assert tuple(STAGE_FUNCTIONS) == STAGES
 
@@ -358,10 +395,12 @@ def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcom
     """Run ``stage`` unless its artifact is cached (or ``force``); commit it atomically."""
     check_stage(stage)
     if stage not in ctx.keys:
-        raise PipelineError(
-            f"stage {stage!r} does not run in this pipeline: it trains on the imported dataset "
-            f"{ctx.spec.dataset}"
+        why = (
+            f"add a [{stage}] table to the pipeline file"
+            if stage == "ppo"
+            else f"it trains on the imported dataset {ctx.spec.dataset}"
         )
+        raise PipelineError(f"stage {stage!r} does not run in this pipeline: {why}")
     k = ctx.keys[stage]
     if k.inputs.get("stage") == "import":
         ctx.upstream(stage)  # an imported dataset is never rebuilt: it must be in the lake

@@ -145,3 +145,25 @@ def test_bench_commands_print_their_json_fields():
     )
     r = runner.invoke(app, ["bench", "mpc", "--setting", "cartpole_force"])
     assert r.exit_code == 2 and "continuous actions" in r.stderr
+
+
+def test_ppo_stage_adds_ppo_return_to_the_results(tmp_path, tiny_doc):
+    tiny_doc["ppo"] = {
+        "timesteps": 256,
+        "num_envs": 4,
+        "n_steps": 32,
+        "batch_size": 64,
+        "n_epochs": 1,
+        "eval_episodes": 2,
+        "eval_repeats": 1,
+    }
+    pipe = write_pipeline(tmp_path / "ppo.toml", tiny_doc)
+    r = runner.invoke(app, ["run", pipe, "--lake", str(tmp_path / "lake"), "--json", "-q"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert "ppo" in doc["stages"]
+    assert all(math.isfinite(row["ppo_return"]["mean"]) for row in doc["results"])
+    del tiny_doc["ppo"]
+    plain = write_pipeline(tmp_path / "plain.toml", tiny_doc)
+    r = runner.invoke(app, ["ppo", plain, "--lake", str(tmp_path / "lake")])
+    assert r.exit_code == 2 and "add a [ppo] table" in r.stderr

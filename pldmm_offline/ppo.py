@@ -1,0 +1,114 @@
+"""PPO inside the personalized model ("OURS + PPO", paper §4.3 and Tables 16-22).
+
+PPO (stable-baselines3) learns from rollouts of the K personalized models only; the true test
+env is used for evaluation, with the reward protocol of §5.4.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+
+from .adaptation import PersonalizedModel
+from .families import Params, TaskFamily
+from .vec_env import PersonalizedVecEnv
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO in the model. The paper trains "400 epochs" without defining one; we count
+    environment steps in the model. Other defaults are SB3's, except the rollout width."""
+
+    timesteps: int = 200_000  # model steps of PPO training
+    num_envs: int = 16  # parallel model rollouts per PPO step
+    n_steps: int = 128  # rollout length per env between updates
+    batch_size: int = 256
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    member: Literal["mean", "sample"] = "mean"
+    eval_episodes: int = 20  # §5.4
+    eval_repeats: int = 5  # §5.4
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class _Curve(BaseCallback):
+    """Records (model steps, gradient steps, mean model return) after every rollout."""
+
+    def __init__(self, env: PersonalizedVecEnv, cfg: PPOConfig, progress=None) -> None:
+        super().__init__()
+        self.env, self.cfg, self.progress = env, cfg, progress
+        self.rows: list[dict] = []
+
+    def _on_step(self) -> bool:
+        if self.progress is not None:
+            self.progress(self.num_timesteps)
+        return True
+
+    def _on_rollout_end(self) -> None:
+        done = self.env.finished_returns
+        per_update = self.cfg.n_steps * self.cfg.num_envs // self.cfg.batch_size
+        self.rows.append(
+            {
+                "timesteps": int(self.num_timesteps),
+                "gradient_steps": int(len(self.rows) * self.cfg.n_epochs * max(per_update, 1)),
+                "model_return": float(np.mean(done)) if done else None,
+            }
+        )
+        self.env.finished_returns = []
+
+
+def train_ppo_in_model(
+    personalized: PersonalizedModel,
+    family: TaskFamily,
+    task: Params,
+    cfg: PPOConfig,
+    progress=None,
+) -> tuple[PPO, list[dict]]:
+    """PPO trained in the personalized model of ``task`` with the task's known reward."""
+    real = family.env(task)
+    env = PersonalizedVecEnv(
+        personalized,
+        family.reward_fn_for(task),
+        family.termination_fn,
+        real.observation_space,
+        real.action_space,
+        cfg.num_envs,
+        family.max_episode_steps,
+        cfg.member,
+        seed=cfg.seed,
+    )
+    real.close()
+    agent = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=cfg.n_steps,
+        batch_size=cfg.batch_size,
+        n_epochs=cfg.n_epochs,
+        learning_rate=cfg.learning_rate,
+        gamma=cfg.gamma,
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+    )
+    curve = _Curve(env, cfg, progress)
+    agent.learn(total_timesteps=cfg.timesteps, callback=curve)
+    return agent, curve.rows
+
+
+def policy_act(agent: PPO):
+    """A batched deterministic policy ``obs (E, S) tensor -> actions tensor`` for evaluation."""
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        actions, _ = agent.predict(obs.numpy(), deterministic=True)
+        return torch.as_tensor(actions)
+
+    return act
