@@ -76,6 +76,9 @@ def plan(spec: PipelineSpec) -> dict[str, StageKey]:
     keys: dict[str, StageKey] = {}
     if spec.dataset is not None:  # an imported dataset stands in for behavior + collect
         keys["collect"] = StageKey("collect", spec.dataset, {"stage": "import", "upstream": {}})
+    elif spec.collect.mode == "replay":  # a policy per task, trained inside collect (B.2.2)
+        config = {**fam, **spec.collect.to_dict(), "behavior": spec.behavior.to_dict()}
+        keys["collect"] = stage_key("collect", config, {})
     else:
         keys["behavior"] = stage_key("behavior", {**fam, **spec.behavior.to_dict()}, {})
         keys["collect"] = stage_key(

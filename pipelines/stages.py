@@ -28,7 +28,7 @@ from lake.store import SCHEMA_VERSION, ArtifactWriter, Lake
 from lake.transitions import read_task, write_any
 from pldmm_offline.adaptation import PersonalizedModel, adapt
 from pldmm_offline.behavior import BehaviorPolicy, train_behavior
-from pldmm_offline.collection import collect_task, epsilon_of
+from pldmm_offline.collection import collect_replay, collect_task, epsilon_of
 from pldmm_offline.data import DataError, Transitions
 from pldmm_offline.evaluation import Summary, episode_returns, mpc_return, prediction_error
 from pldmm_offline.families import TaskFamily, get_family, task_label
@@ -128,19 +128,25 @@ def load_behavior(ctx: StageContext) -> tuple[BehaviorPolicy, dict]:
 # ----- collect ----------------------------------------------------------------------------
 def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
     cfg, fam = ctx.spec.collect, ctx.family
-    policy, behavior_metrics = load_behavior(ctx)
-    eps = epsilon_of(cfg.quality)
-    provenance = {
-        "family": fam.name,
-        "quality": cfg.quality,
-        "epsilon": eps,
-        "format": cfg.format,
-        "seed": cfg.seed,
-        "behavior": {
+    replay = cfg.mode == "replay"
+    if replay:
+        policy, behavior_metrics = None, {}
+        behavior_info = {"mode": "replay", **ctx.spec.behavior.to_dict()}
+    else:
+        policy, behavior_metrics = load_behavior(ctx)
+        behavior_info = {
             "key": ctx.keys["behavior"].key,
             "algo": ctx.spec.behavior.algo,
             "return_mean": behavior_metrics.get("return_mean"),
-        },
+        }
+    eps = epsilon_of(cfg.quality)
+    provenance = {
+        "family": fam.name,
+        "quality": "replay" if replay else cfg.quality,
+        "epsilon": None if replay else eps,
+        "format": cfg.format,
+        "seed": cfg.seed,
+        "behavior": behavior_info,
         "schema_version": SCHEMA_VERSION,
         "versions": {lib: version(lib) for lib in ("pldmm-offline", "gymnasium", "torch")},
     }
@@ -148,7 +154,7 @@ def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
     all_tasks = task_ids(fam)
     units = ctx.lake.work_dir(ctx.keys["collect"].kind, ctx.keys["collect"].key)
     with ctx.reporter.bar(
-        f"collect: {cfg.quality} in {len(all_tasks)} tasks", len(all_tasks)
+        f"collect: {'replay' if replay else cfg.quality} in {len(all_tasks)} tasks", len(all_tasks)
     ) as bar:
         for i, (task_id, split, params) in enumerate(all_tasks):
             n = cfg.train_trajectories if split == "train" else cfg.test_trajectories
@@ -158,7 +164,11 @@ def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
             if unit.is_dir():
                 data = Transitions(**read_task(unit, task_id)[0])
             else:
-                data = collect_task(fam, params, policy, n, eps, _seed(cfg.seed, i), next_episode)
+                seed = _seed(cfg.seed, i)
+                if replay:
+                    data = collect_replay(fam, params, ctx.spec.behavior, n, seed, next_episode)
+                else:
+                    data = collect_task(fam, params, policy, n, eps, seed, next_episode)
                 meta = {**provenance, "task_id": task_id, "split": split, "params": params}
                 tmp = units / f".tmp-{task_id}"
                 shutil.rmtree(tmp, ignore_errors=True)

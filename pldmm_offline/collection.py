@@ -12,11 +12,13 @@ come from generators derived from it.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Literal
 
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
 
+from .behavior import BehaviorConfig, train_behavior
 from .data import EpisodeBuilder, Transitions
 from .families import Params, TaskFamily
 
@@ -31,6 +33,10 @@ class CollectConfig:
     train_trajectories: int = 100  # per training task; B.1.5
     test_trajectories: int = 5  # per test task, used for adaptation (K); B.1.5
     format: Literal["parquet", "hdf5"] = "parquet"  # storage format of the lake partitions
+    # epsilon: one behavior policy (trained on the nominal task) mixed with random actions
+    # (B.1.5); replay: a policy trained on each task, its training experience kept as the data,
+    # a mixture of behavior policies (B.2.2)
+    mode: Literal["epsilon", "replay"] = "epsilon"
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -87,3 +93,84 @@ def collect_task(
     for e in envs:
         e.close()
     return out.build(discrete)
+
+
+class ReplayRecorder(BaseCallback):
+    """Records every environment step an SB3 agent takes while it learns (its experience)."""
+
+    def __init__(self, discrete: bool) -> None:
+        super().__init__()
+        self.discrete = discrete
+        self.out = EpisodeBuilder()
+        self.episode: np.ndarray | None = None
+        self.step_index: np.ndarray | None = None
+        self.next_episode = 0
+
+    def _on_step(self) -> bool:
+        loc = self.locals
+        n = self.training_env.num_envs
+        if self.episode is None:
+            self.episode = np.arange(n)
+            self.step_index = np.zeros(n, np.int32)
+            self.next_episode = n
+        obs = np.asarray(self.model._last_obs, np.float32)  # the state the action was taken in
+        new_obs = np.array(loc["new_obs"], np.float32)
+        actions = np.asarray(loc.get("clipped_actions", loc["actions"]))
+        infos, dones = loc["infos"], np.asarray(loc["dones"])
+        truncated = np.array([bool(i.get("TimeLimit.truncated", False)) for i in infos])
+        for i in np.flatnonzero(dones):
+            new_obs[i] = infos[i]["terminal_observation"]  # the real next state, before reset
+        self.out.add(
+            self.episode.copy(),
+            self.step_index.copy(),
+            obs,
+            actions.reshape(n) if self.discrete else actions.reshape(n, -1),
+            new_obs,
+            np.asarray(loc["rewards"]),
+            dones & ~truncated,
+            truncated,
+        )
+        self.step_index += 1
+        for i in np.flatnonzero(dones):
+            self.episode[i] = self.next_episode
+            self.next_episode += 1
+            self.step_index[i] = 0
+        return True
+
+    def episodes(self) -> Transitions:
+        """The complete episodes recorded (an episode cut off by the end of training is
+        dropped)."""
+        data = self.out.build(self.discrete)
+        starts, lengths = data.episode_bounds()
+        last = data.terminated | data.truncated
+        complete = np.flatnonzero(last[starts + lengths - 1])
+        return data.select_episodes(complete)
+
+
+def collect_replay(
+    family: TaskFamily,
+    task: Params,
+    behavior: BehaviorConfig,
+    trajectories: int,
+    seed: int,
+    first_episode_id: int = 0,
+) -> Transitions:
+    """B.2.2: train a policy on ``task`` and keep ``trajectories`` episodes of its experience,
+    evenly spaced over training, so early (poor) and late (good) behavior are both in the data.
+    """
+    env = family.env(task)
+    discrete = hasattr(env.action_space, "n")
+    recorder = ReplayRecorder(discrete)
+    train_behavior(env, replace(behavior, seed=seed), callback=recorder)
+    data = recorder.episodes()
+    count = data.num_episodes
+    if count < trajectories:
+        raise ValueError(
+            f"training for {behavior.timesteps} steps gave {count} complete episodes in task "
+            f"{dict(task)}, fewer than the {trajectories} asked for; raise behavior.timesteps"
+        )
+    pick = np.linspace(0, count - 1, trajectories).round().astype(int)
+    data = data.select_episodes(pick)
+    _, lengths = data.episode_bounds()
+    ids = np.repeat(first_episode_id + np.arange(trajectories), lengths)
+    return Transitions(**{**vars(data), "episode": ids.astype(np.int64)})

@@ -1,6 +1,7 @@
 """The stage cache, atomic commits and resumable training, on the tiny pipeline."""
 
 import contextlib
+import json
 import math
 import shutil
 
@@ -13,7 +14,7 @@ from lake.store import MANIFEST, Lake
 from pipelines.cache import plan
 from pipelines.progress import Bar, Reporter
 from pipelines.spec import spec_from_dict
-from pipelines.stages import load_model, load_personalized, make_context, run_stage
+from pipelines.stages import load_model, load_personalized, load_split, make_context, run_stage
 from pldmm_offline.adaptation import PersonalizedEnv
 from pldmm_offline.families import get_family
 
@@ -192,3 +193,21 @@ def test_collect_resumes_at_the_first_missing_task(tiny_run, tmp_path):
     a = fresh.get("datasets", key).manifest["files"]
     b = lake.get("datasets", key).manifest["files"]
     assert a == b
+
+
+def test_replay_mode_keeps_each_tasks_own_training_experience(tmp_path, tiny_doc):
+    """B.2.2: a policy per task, its experience as the data; no nominal behavior stage."""
+    tiny_doc["collect"]["mode"] = "replay"
+    spec = spec_from_dict(tiny_doc)
+    keys = plan(spec)
+    assert "behavior" not in keys and keys["collect"].inputs["upstream"] == {}
+    lake = Lake(tmp_path / "lake")
+    ctx = make_context(lake, spec, Reporter(enabled=False))
+    run_stage(ctx, "collect")
+    art = lake.get("datasets", keys["collect"].key)
+    doc = json.loads(art.file("tasks.json").read_text())
+    assert doc["provenance"]["quality"] == "replay"
+    train = [t for t in doc["tasks"] if t["split"] == "train"]
+    assert len(train) == 5 and all(t["episodes"] == 4 for t in train)
+    for _, data in load_split(ctx, "test"):
+        assert data.num_episodes == 2  # validated: every episode chains
