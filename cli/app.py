@@ -27,7 +27,12 @@ from pipelines.runner import run_pipeline
 from pipelines.sharing import export_minari, export_parquet, import_minari, import_parquet
 from pipelines.spec import load_spec
 from pipelines.stages import check_stage, make_context, run_stage
-from pldmm_offline.bench import mpc_benchmark, paper_model, train_benchmark
+from pldmm_offline.bench import (
+    collection_benchmark,
+    mpc_benchmark,
+    paper_model,
+    train_benchmark,
+)
 from pldmm_offline.data import DataError
 from pldmm_offline.families import (
     UnknownFamilyError,
@@ -401,6 +406,19 @@ def bench_mpc(
             obs_dim, space.shape[0], paper_model(setting), CEMConfig(), episodes=episodes
         ),
     }
+    _print_bench(result, as_json)
+
+
+@bench_app.command("collect")
+@guarded
+def bench_collect(
+    setting: SettingOpt = "halfcheetah_mass",
+    trajectories: Annotated[int, typer.Option(help="Parallel episodes collected.")] = 16,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """ε-mixed collection throughput (behavior policy included) next to raw gymnasium stepping
+    with random actions, measured in the same run."""
+    result = {"setting": setting, **collection_benchmark(get_family(setting), trajectories)}
     _print_bench(result, as_json)
 
 

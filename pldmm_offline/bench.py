@@ -171,3 +171,43 @@ def train_benchmark(
         "fast_first_last_loss": [fast_losses[0], fast_losses[-1]],
         "reference_first_last_loss": [ref_losses[0], ref_losses[-1]],
     }
+
+
+def collection_benchmark(family, trajectories: int = 16, algo: str | None = None) -> dict:
+    """ε-mixed collection (behavior policy included) against raw stepping with random actions.
+
+    The behavior policy is an untrained SB3 agent of the default algorithm: the same network
+    and inference cost as a trained one. Both sides make the same number of env steps.
+    """
+    from .behavior import (
+        BehaviorConfig,
+        BehaviorPolicy,
+        _make_agent,
+        default_algo,
+        default_hyperparams,
+    )
+    from .collection import collect_task
+
+    env = family.env(family.nominal)
+    discrete = hasattr(env.action_space, "n")
+    algo = algo or default_algo(discrete)
+    cfg = BehaviorConfig(algo=algo, hyperparams=default_hyperparams(algo, family.name))
+    policy = BehaviorPolicy(_make_agent(env, cfg))
+    t0 = time.perf_counter()
+    data = collect_task(family, family.nominal, policy, trajectories, 0.2, seed=0)
+    collect_s = time.perf_counter() - t0
+    steps = len(data)
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    raw_s = time.perf_counter() - t0
+    return {
+        "env_steps": steps,
+        "collect_steps_per_s": steps / collect_s,
+        "raw_random_steps_per_s": steps / raw_s,
+        "fraction_of_raw": raw_s / collect_s,
+        "algo": algo,
+    }

@@ -27,6 +27,26 @@ from gymnasium.spaces import Box
 
 SCALABLE_FIELDS = ("body_mass", "body_inertia", "dof_damping", "geom_friction")
 
+_SEEN_WARNINGS: set[str] = set()
+
+
+def _mujoco_warning(message: str) -> None:
+    """MuJoCo's warnings as Python warnings, each distinct one once per process.
+
+    MuJoCo's default handler prints every warning to stderr and appends it to MUJOCO_LOG.TXT in
+    the current folder; gymnasium's HalfCheetah XML triggers a deprecation warning each time an
+    env is built, which would litter logs and the user's folder.
+    """
+    import warnings
+
+    text = message.strip()
+    if text not in _SEEN_WARNINGS:
+        _SEEN_WARNINGS.add(text)
+        warnings.warn(f"MuJoCo: {text}", RuntimeWarning, stacklevel=2)
+
+
+mujoco.set_mju_user_warning(_mujoco_warning)
+
 
 class MujocoTaskWrapper(gym.Wrapper):
     """A gymnasium MuJoCo env with scaled model fields, clipped actions, appended observation
