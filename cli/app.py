@@ -20,6 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from lake.errors import LakeError
+from lake.remote import open_lake
 from lake.store import Lake
 from pipelines.errors import PipelineError
 from pipelines.progress import Reporter
@@ -65,7 +66,8 @@ LakeOpt = Annotated[
     typer.Option(
         "--lake",
         envvar="PLDMM_LAKE",
-        help="Lake root folder (default ./lake-data, or $PLDMM_LAKE).",
+        help="Lake root: a folder (default ./lake-data, or $PLDMM_LAKE) or an object-store URI "
+        "such as s3://bucket/prefix.",
     ),
 ]
 SetOpt = Annotated[
@@ -131,7 +133,7 @@ def run(
     spec = load_spec(pipeline, set_ or [])
     for s in force or []:
         check_stage(s)
-    result = run_pipeline(spec, Lake(lake), force or [], Reporter(enabled=not quiet))
+    result = run_pipeline(spec, open_lake(lake), force or [], Reporter(enabled=not quiet))
     if as_json:
         sys.stdout.write(json.dumps(result.to_json(), indent=2) + "\n")
     else:
@@ -148,7 +150,7 @@ def _stage_command(stage: str, doc: str):
         quiet: QuietOpt = False,
     ) -> None:
         spec = load_spec(pipeline, set_ or [])
-        ctx = make_context(Lake(lake), spec, Reporter(enabled=not quiet))
+        ctx = make_context(open_lake(lake), spec, Reporter(enabled=not quiet))
         o = run_stage(ctx, stage, force=force)
         art = ctx.lake.get(ctx.keys[stage].kind, o.key)
         sys.stdout.write(
@@ -219,9 +221,10 @@ def families(as_json: Annotated[bool, typer.Option("--json")] = False) -> None:
 
 
 def _open_lake(lake: str) -> Lake:
-    if not os.path.isdir(lake):
+    """An existing lake (a folder or an object-store URI); never creates one."""
+    if "://" not in lake and not os.path.isdir(lake):
         raise LakeError(f"no lake at {lake!r}")
-    return Lake(lake, create=False)
+    return open_lake(lake, create=False)
 
 
 def _summary(a) -> dict:
@@ -244,7 +247,7 @@ def lake_ls(
     lake: LakeOpt = DEFAULT_LAKE, as_json: Annotated[bool, typer.Option("--json")] = False
 ) -> None:
     """List the committed artifacts: key, kind, family, tasks, size, created."""
-    rows = [_summary(a) for a in _open_lake(lake).list()]
+    rows = [_summary(a) for a in _open_lake(lake).list(fetch=False)]
     if as_json:
         sys.stdout.write(json.dumps(rows, indent=2) + "\n")
         return
@@ -284,7 +287,7 @@ def lake_verify(
 ) -> None:
     """Re-hash files against their manifests; report every mismatch; exit 1 on any."""
     store = _open_lake(lake)
-    arts = [store.find(key)] if key else store.list()
+    arts = [store.find(key)] if key else store.list(fetch=False)
     problems = store.verify(arts)
     for line in problems:
         typer.echo(line)
@@ -303,7 +306,8 @@ def lake_gc(
     Do not run it while a stage is writing to the same lake."""
     store = _open_lake(lake)
     for p in store.collect_garbage(dry_run=dry_run):
-        typer.echo(("would remove " if dry_run else "removed ") + str(p.relative_to(store.root)))
+        where = p if isinstance(p, str) else str(p.relative_to(store.root))
+        typer.echo(("would remove " if dry_run else "removed ") + where)
 
 
 @lake_app.command("export")
@@ -347,7 +351,7 @@ def lake_import(
     lake: LakeOpt = DEFAULT_LAKE,
 ) -> None:
     """Bring a shared dataset into the lake; prints its key for `[pipeline] dataset = KEY`."""
-    store = Lake(lake)
+    store = open_lake(lake)
     if parquet is not None:
         key = import_parquet(store, parquet)
     elif minari_root is not None and train and test:

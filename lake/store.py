@@ -143,7 +143,8 @@ class Lake:
             raise LakeError(f"manifest of {kind}/{key} is corrupt: {e}") from None
         return Artifact(kind, key, path, manifest)
 
-    def list(self, kind: str | None = None) -> list[Artifact]:
+    def list(self, kind: str | None = None, fetch: bool = True) -> list[Artifact]:
+        """Committed artifacts (of ``kind``); ``fetch=False`` reads manifests only (remote)."""
         kinds = [kind] if kind else list(KINDS)
         out = []
         for k in kinds:
@@ -189,35 +190,40 @@ class Lake:
                 "metrics": writer.metrics,
             }
             (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-            if replace and final.exists():
-                trash = final.parent / f".trash-{key}-{uuid.uuid4().hex[:8]}"
-                os.rename(final, trash)
-                os.rename(tmp, final)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                try:
-                    os.rename(tmp, final)
-                except OSError:
-                    if not (final / MANIFEST).is_file():
-                        raise
-                    shutil.rmtree(tmp)  # another process committed this key first: keep theirs
+            self._publish(kind, key, tmp, replace)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         shutil.rmtree(self.root / "_work" / kind / key, ignore_errors=True)
+
+    def _publish(self, kind: str, key: str, tmp: Path, replace: bool) -> None:
+        """Move a complete temporary folder (manifest included) into place."""
+        final = self.path(kind, key)
+        if replace and final.exists():
+            trash = final.parent / f".trash-{key}-{uuid.uuid4().hex[:8]}"
+            os.rename(final, trash)
+            os.rename(tmp, final)
+            shutil.rmtree(trash, ignore_errors=True)
+            return
+        try:
+            os.rename(tmp, final)
+        except OSError:
+            if not (final / MANIFEST).is_file():
+                raise
+            shutil.rmtree(tmp)  # another process committed this key first: keep theirs
 
     # ----- catalog ---------------------------------------------------------------------
     def find(self, key_prefix: str) -> Artifact:
         """The one committed artifact whose key starts with ``key_prefix`` (any kind)."""
         if not re.fullmatch(r"[0-9a-f]{4,64}", key_prefix):
             raise LakeError(f"bad artifact key {key_prefix!r}: expected 4-64 lowercase hex digits")
-        hits = [a for a in self.list() if a.key.startswith(key_prefix)]
+        hits = [a for a in self.list(fetch=False) if a.key.startswith(key_prefix)]
         if not hits:
             raise MissingArtifactError(f"no artifact with key {key_prefix!r} in lake {self.root}")
         if len(hits) > 1:
             names = ", ".join(f"{a.kind}/{a.key}" for a in hits)
             raise LakeError(f"key {key_prefix!r} is ambiguous: {names}")
-        return hits[0]
+        return self.get(hits[0].kind, hits[0].key)
 
     def verify(self, artifacts: list[Artifact] | None = None) -> list[str]:
         """Re-hash every file against its manifest; one line per mismatch (empty: all good)."""
