@@ -19,6 +19,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from lake.bench import storage_benchmark
 from lake.errors import LakeError
 from lake.remote import open_lake
 from lake.store import Lake
@@ -276,7 +277,10 @@ def lake_show(
     """Print an artifact's manifest: inputs (config, upstream keys, versions), files, row
     counts and metrics."""
     art = _open_lake(lake).find(key)
-    sys.stdout.write(json.dumps({"path": str(art.path), **art.manifest}, indent=2) + "\n")
+    doc = {"path": str(art.path), **art.manifest}
+    if art.kind == "datasets":  # the data's provenance lives in its sidecar
+        doc["provenance"] = json.loads(art.file("tasks.json").read_text())["provenance"]
+    sys.stdout.write(json.dumps(doc, indent=2) + "\n")
 
 
 @lake_app.command("verify")
@@ -424,6 +428,23 @@ def bench_collect(
     with random actions, measured in the same run."""
     result = {"setting": setting, **collection_benchmark(get_family(setting), trajectories)}
     _print_bench(result, as_json)
+
+
+@bench_app.command("lake")
+@guarded
+def bench_lake(
+    transitions: Annotated[
+        int, typer.Option(help="Rows of the HalfCheetah-shaped dataset.")
+    ] = 500_000,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Parquet against HDF5: write/read throughput and size on disk against raw arrays."""
+    result = {"setting": "halfcheetah-shaped", **storage_benchmark(transitions)}
+    if as_json:
+        sys.stdout.write(json.dumps(result, indent=2) + "\n")
+        return
+    for fmt in ("parquet", "hdf5"):
+        _print_bench({"setting": fmt, **result[fmt]}, False)
 
 
 def _print_bench(result: dict, as_json: bool) -> None:

@@ -227,8 +227,12 @@ class Lake:
 
     def verify(self, artifacts: list[Artifact] | None = None) -> list[str]:
         """Re-hash every file against its manifest; one line per mismatch (empty: all good)."""
+        return self.verify_local(self.list() if artifacts is None else artifacts)
+
+    def verify_local(self, artifacts: list[Artifact]) -> list[str]:
+        """Re-hash the local copies of ``artifacts`` (for a remote lake: its mirror)."""
         problems = []
-        for a in self.list() if artifacts is None else artifacts:
+        for a in artifacts:
             listed = a.manifest.get("files", {})
             for name, entry in sorted(listed.items()):
                 p = a.path / name

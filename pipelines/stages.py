@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from lake.errors import MissingArtifactError
+from lake.errors import LakeError, MissingArtifactError
 from lake.store import SCHEMA_VERSION, ArtifactWriter, Lake
 from lake.transitions import read_task, write_any
 from pldmm_offline.adaptation import PersonalizedModel, adapt
@@ -58,7 +58,7 @@ class StageContext:
         """The committed artifact of ``stage``; a clear error if it has not been run."""
         k = self.keys[stage]
         try:
-            return self.lake.get(k.kind, k.key)
+            art = self.lake.get(k.kind, k.key)
         except MissingArtifactError:
             if k.inputs.get("stage") == "import":
                 hint = "bring it in with `pldmm lake import`"
@@ -68,6 +68,13 @@ class StageContext:
                 f"missing upstream artifact: stage {stage!r} ({k.kind}/{k.key}) is not in the "
                 f"lake; {hint}"
             ) from None
+        problems = self.lake.verify_local([art])  # the copy the stage is about to read
+        if problems:
+            raise LakeError(
+                f"upstream artifact {k.kind}/{k.key} is damaged ({problems[0]}); "
+                "`pldmm lake verify` lists every problem"
+            )
+        return art
 
 
 @dataclass(frozen=True)

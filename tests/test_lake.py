@@ -169,3 +169,50 @@ def test_keys_cannot_escape_the_lake(tiny_run):
     assert r.exit_code == 2 and "bad artifact key" in r.stderr
     with pytest.raises(LakeError, match="bad artifact key"):
         lake.path("models", "../x")
+
+
+def test_pandas_and_duckdb_read_the_lake_without_our_code(tiny_run):
+    import duckdb
+    import pandas as pd
+
+    lake, _, _ = tiny_run
+    art = _dataset(lake)
+    root = art.path / "transitions"
+    frame = pd.read_parquet(root)
+    assert len(frame) == sum(art.manifest["row_counts"].values())
+    assert set(frame["task"].astype(str)) >= {"train-00", "test-04"}
+    assert len(frame["obs"].iloc[0]) == 4
+    con = duckdb.connect()
+    rows = con.execute(
+        f"SELECT task, count(*) FROM read_parquet('{root}/*/*.parquet', hive_partitioning=true) "
+        "GROUP BY task ORDER BY task"
+    ).fetchall()
+    assert dict(rows) == art.manifest["row_counts"]
+
+
+def test_a_damaged_upstream_artifact_stops_the_next_stage(tiny_run, tmp_path):
+    from lake.errors import LakeError as Damaged
+    from pipelines.progress import Reporter
+    from pipelines.stages import make_context, run_stage
+
+    lake, spec, result = tiny_run
+    shutil.copytree(lake.root, tmp_path / "lake")
+    copy = Lake(tmp_path / "lake")
+    part = copy.get("datasets", result.stages["collect"].key).path / "transitions"
+    victim = next(part.rglob("*.parquet"))
+    data = bytearray(victim.read_bytes())
+    data[100] ^= 0x01
+    victim.write_bytes(bytes(data))
+    ctx = make_context(copy, spec, Reporter(enabled=False))
+    with pytest.raises(Damaged, match="is damaged"):
+        run_stage(ctx, "train", force=True)
+
+
+def test_truncated_hdf5_is_rejected(tmp_path):
+    from lake.transitions import write_task_hdf5
+
+    folder = tmp_path / "ds"
+    path = write_task_hdf5(folder, "train-00", _cols(), {})
+    path.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(LakeError, match="unreadable"):
+        read_task(folder, "train-00")
