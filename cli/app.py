@@ -30,6 +30,7 @@ from pipelines.sharing import export_minari, export_parquet, import_minari, impo
 from pipelines.spec import load_spec
 from pipelines.stages import check_stage, make_context, run_stage
 from pldmm_offline.bench import (
+    behavior_benchmark,
     collection_benchmark,
     mpc_benchmark,
     paper_model,
@@ -427,6 +428,19 @@ def bench_collect(
     """ε-mixed collection throughput (behavior policy included) next to raw gymnasium stepping
     with random actions, measured in the same run."""
     result = {"setting": setting, **collection_benchmark(get_family(setting), trajectories)}
+    _print_bench(result, as_json)
+
+
+@bench_app.command("behavior")
+@guarded
+def bench_behavior(
+    setting: SettingOpt = "halfcheetah_mass",
+    algo: Annotated[str, typer.Option(help="dqn | ppo | sac")] = "sac",
+    timesteps: Annotated[int, typer.Option(help="Training budget in env steps.")] = 20_000,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Wall time and return reached by one behavior-policy budget on the nominal task."""
+    result = {"setting": setting, **behavior_benchmark(get_family(setting), algo, timesteps)}
     _print_bench(result, as_json)
 
 

@@ -211,3 +211,36 @@ def collection_benchmark(family, trajectories: int = 16, algo: str | None = None
         "fraction_of_raw": raw_s / collect_s,
         "algo": algo,
     }
+
+
+def behavior_benchmark(
+    family, algo: str, timesteps: int, eval_episodes: int = 5, seed: int = 0
+) -> dict:
+    """Wall time and reached return of one behavior-policy budget on the nominal task."""
+    from .behavior import BehaviorConfig, default_hyperparams, train_behavior
+    from .evaluation import episode_returns
+
+    cfg = BehaviorConfig(
+        algo=algo,
+        timesteps=timesteps,
+        seed=seed,
+        hyperparams=default_hyperparams(algo, family.name),
+    )
+    t0 = time.perf_counter()
+    policy = train_behavior(family.env(family.nominal), cfg)
+    seconds = time.perf_counter() - t0
+    returns = episode_returns(
+        family,
+        family.nominal,
+        lambda o: torch.as_tensor(np.asarray(policy(o.numpy()))),
+        eval_episodes,
+        seed + 1,
+    )
+    return {
+        "algo": algo,
+        "timesteps": timesteps,
+        "train_seconds": seconds,
+        "steps_per_s": timesteps / seconds,
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+    }
