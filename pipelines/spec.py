@@ -168,6 +168,9 @@ def spec_from_dict(
         {s: _build(s, cls, doc[s], seed) for s, cls in OPTIONAL_SECTIONS.items() if s in doc}
     )
     configs["behavior"] = resolve_behavior(configs["behavior"], head["family"])
+    if configs["model"].encoder == "oracle":  # z is the true parameter vector
+        n_params = len(get_family(head["family"]).params)
+        configs["model"] = dataclasses.replace(configs["model"], latent_dim=n_params)
     if configs["collect"].quality not in QUALITIES:
         raise PipelineError(
             f"[collect].quality {configs['collect'].quality!r} is not one of {sorted(QUALITIES)}"

@@ -228,6 +228,11 @@ def load_split(ctx: StageContext, split: str) -> list[tuple[dict, Transitions]]:
     return out
 
 
+def task_vector(family: TaskFamily, params: dict) -> np.ndarray:
+    """A task's parameters as a float32 vector in the family's parameter order."""
+    return np.array([float(params[p]) for p in family.params], np.float32)
+
+
 def action_dim(space: gym.Space) -> int:
     return int(space.n) if isinstance(space, gym.spaces.Discrete) else int(np.prod(space.shape))
 
@@ -235,10 +240,16 @@ def action_dim(space: gym.Space) -> int:
 # ----- train ------------------------------------------------------------------------------
 def stage_train(ctx: StageContext, w: ArtifactWriter) -> None:
     fam, spec = ctx.family, ctx.spec
-    data = Transitions.concat([d for _, d in load_split(ctx, "train")])
+    parts = load_split(ctx, "train")
+    data = Transitions.concat([d for _, d in parts])
+    # per-row true task parameters, for the oracle only (PLDMM never sees them)
+    params = np.concatenate([np.tile(task_vector(fam, t["params"]), (len(d), 1)) for t, d in parts])
+    task_params = params if spec.model.encoder == "oracle" else None
     space = fam.env(fam.nominal).action_space
-    model = build_model(data, action_dim(space), spec.model, seed=spec.train.seed)
-    trainer = Trainer(model, data, spec.train, device=spec.device)
+    model = build_model(
+        data, action_dim(space), spec.model, seed=spec.train.seed, task_params=task_params
+    )
+    trainer = Trainer(model, data, spec.train, device=spec.device, task_params=task_params)
     ckpt = ctx.lake.work_dir(ctx.keys["train"].kind, ctx.keys["train"].key) / "checkpoint.pt"
     if ckpt.is_file():
         trainer.load_state_dict(torch.load(ckpt, weights_only=True, map_location=spec.device))
@@ -289,7 +300,8 @@ def stage_adapt(ctx: StageContext, w: ArtifactWriter) -> None:
     model = load_model(ctx)
     latents = {}
     for i, (task, data) in enumerate(load_split(ctx, "test")):
-        pm = adapt(model, data, np.random.default_rng(_seed(ctx.spec.adapt.seed, i)))
+        rng = np.random.default_rng(_seed(ctx.spec.adapt.seed, i))
+        pm = adapt(model, data, rng, task_vector(ctx.family, task["params"]))
         latents[task["task_id"]] = {"z": pm.z, "initial_states": pm.initial_states}
     torch.save(latents, w.file("latents.pt"))
     w.metrics = {tid: {"members": int(v["z"].shape[0])} for tid, v in latents.items()}

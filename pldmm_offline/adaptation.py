@@ -75,11 +75,17 @@ class PersonalizedModel:
 
 
 @torch.no_grad()
-def adapt(model: MetaModel, test_data: Transitions, rng: np.random.Generator) -> PersonalizedModel:
+def adapt(
+    model: MetaModel,
+    test_data: Transitions,
+    rng: np.random.Generator,
+    task_params: np.ndarray | None = None,
+) -> PersonalizedModel:
     """Algorithm 2: one L-step context from each trajectory of ``test_data`` -> K fixed latents.
 
     The context's position in its trajectory is drawn uniformly (§4.1: "fixed or randomly
-    selected").
+    selected"). ``task_params`` (P,) is used by the oracle only, which takes the true
+    parameters as its latent instead of inferring them.
     """
     model.eval()
     starts, lengths = test_data.episode_bounds()
@@ -87,7 +93,13 @@ def adapt(model: MetaModel, test_data: Transitions, rng: np.random.Generator) ->
     first = rng.integers(0, np.maximum(lengths - L, 0) + 1)
     rows = starts[:, None] + np.minimum(first[:, None] + np.arange(L), lengths[:, None] - 1)
     cols = {k: torch.as_tensor(getattr(test_data, k)) for k in ("obs", "action", "next_obs")}
-    z = model.encode(cols["obs"][rows], cols["action"][rows], cols["next_obs"][rows])  # (K, Z)
+    if model.cfg.encoder == "oracle":  # the true parameters (P,), one copy per trajectory
+        if task_params is None:
+            raise ValueError("the oracle adapts from the true task parameters")
+        task = torch.as_tensor(task_params, dtype=torch.float32).expand(len(starts), -1)
+        z = model.oracle_latent(task)
+    else:
+        z = model.encode(cols["obs"][rows], cols["action"][rows], cols["next_obs"][rows])  # (K, Z)
     return PersonalizedModel(model, z, cols["obs"][starts].clone())
 
 

@@ -14,7 +14,7 @@ Design choices the paper leaves open, stated once here:
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -36,6 +36,11 @@ class MetaModelConfig:
     encoder_heads: int = 1  # Table 7
     encoder_layers: int = 2  # not given in the paper
     encoder_ff_width: int = 128  # transformer feed-forward width; not given in the paper
+    # task inference (§5.6): transformer (PLDMM); mlp (PLDMM-MLP of Table 3: the flattened
+    # context through 2 hidden layers of width 200); oracle (the true task parameters as z,
+    # normalized: the floor that task inference can reach; latent_dim is then their number)
+    encoder: Literal["transformer", "mlp", "oracle"] = "transformer"
+    mlp_encoder_width: int = 200  # Table 3
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -156,6 +161,18 @@ class ContextEncoder(nn.Module):
         return self.to_latent(h).reshape(*lead, -1)
 
 
+class MLPContextEncoder(nn.Module):
+    """PLDMM-MLP (Table 3): the L points flattened, 2 hidden Swish layers, linear to Z."""
+
+    def __init__(self, point_dim: int, cfg: MetaModelConfig) -> None:
+        super().__init__()
+        self.net = mlp(point_dim * cfg.context_length, cfg.mlp_encoder_width, 2, cfg.latent_dim)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """points (..., L, P) -> z (..., Z)."""
+        return self.net(points.flatten(-2))
+
+
 class Batch(NamedTuple):
     """One training batch in the trajectory-major layout of Algorithm 1.
 
@@ -170,6 +187,7 @@ class Batch(NamedTuple):
     action: torch.Tensor  # (B, T) or (B, T, A)
     next_obs: torch.Tensor  # (B, T, S)
     reward: torch.Tensor  # (B, T)
+    task: torch.Tensor | None = None  # (B, P) true task parameters, for the oracle only
 
 
 class Losses(NamedTuple):
@@ -196,7 +214,12 @@ class MetaModel(nn.Module):
         self.delta_norm = Normalizer(obs_dim)
         self.action_norm = Normalizer(action_dim)
         self.reward_norm = Normalizer(1)
-        self.encoder = ContextEncoder(2 * obs_dim + action_dim, cfg)
+        point_dim = 2 * obs_dim + action_dim
+        if cfg.encoder == "mlp":
+            self.encoder: nn.Module = MLPContextEncoder(point_dim, cfg)
+        else:  # the oracle keeps an (unused) encoder so that checkpoints share one layout
+            self.encoder = ContextEncoder(point_dim, cfg)
+        self.task_norm = Normalizer(cfg.latent_dim)  # oracle: the task parameters' statistics
         in_dim = cfg.latent_dim + obs_dim + action_dim
         self.decoder = GaussianMLP(in_dim, obs_dim, cfg.decoder_width, cfg.decoder_depth)
         self.reward_model = GaussianMLP(
@@ -226,6 +249,10 @@ class MetaModel(nn.Module):
         )
 
     # ----- the three modules ---------------------------------------------------------------
+    def oracle_latent(self, task: torch.Tensor) -> torch.Tensor:
+        """The oracle's z: normalized true task parameters, (…, P)."""
+        return self.task_norm(task)
+
     def encode(self, ctx_obs, ctx_action, ctx_next_obs) -> torch.Tensor:
         """Contexts (…, L, ·) -> z (…, Z)."""
         return self.encoder(self.context_points(ctx_obs, ctx_action, ctx_next_obs))
@@ -249,7 +276,13 @@ class MetaModel(nn.Module):
     # ----- Eq. 2 ---------------------------------------------------------------------------
     def loss(self, batch: Batch) -> Losses:
         """Loss = L_pred + beta * L_meta (Eq. 2), plus the reward model's NLL (Alg. 1, l. 22)."""
-        z = self.encode(batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs)  # (B, N, Z)
+        if self.cfg.encoder == "oracle":
+            if batch.task is None:
+                raise ValueError("the oracle needs the true task parameters in the batch")
+            n = batch.ctx_obs.shape[1]
+            z = self.oracle_latent(batch.task)[:, None].expand(-1, n, -1)  # (B, N, P)
+        else:
+            z = self.encode(batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs)  # (B, N, Z)
         # every target transition of a trajectory is predicted once per context: (B, T, N, S)
         sa = torch.cat([self.obs_norm(batch.obs), self.action_features(batch.action)], dim=-1)
         mean, log_std = self.decoder.forward_split(z[:, None], sa[:, :, None])

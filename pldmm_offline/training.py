@@ -42,7 +42,13 @@ class TrainConfig:
 class ContextSampler:
     """Draws :class:`Batch` es from :class:`Transitions` by vectorized indexing."""
 
-    def __init__(self, data: Transitions, context_length: int, device: str = "cpu") -> None:
+    def __init__(
+        self,
+        data: Transitions,
+        context_length: int,
+        device: str = "cpu",
+        task_params: np.ndarray | None = None,
+    ) -> None:
         if len(data) == 0:
             raise DataError("cannot train on an empty dataset")
         self.L = context_length
@@ -53,6 +59,8 @@ class ContextSampler:
             name: torch.as_tensor(getattr(data, name), device=device)
             for name in ("obs", "action", "next_obs", "reward")
         }
+        # (T, P) true task parameters of every row, used by the oracle only
+        self.task = None if task_params is None else torch.as_tensor(task_params, device=device)
 
     def context_rows(self, episodes: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
         """Row indices (len(episodes), n, L) of n contexts of L consecutive steps per episode.
@@ -78,17 +86,26 @@ class ContextSampler:
             action=c["action"][tgt],
             next_obs=c["next_obs"][tgt],
             reward=c["reward"][tgt],
+            task=None if self.task is None else self.task[tgt[:, 0]],
         )
 
 
 def build_model(
-    data: Transitions, action_dim: int, cfg: MetaModelConfig, seed: int = 0
+    data: Transitions,
+    action_dim: int,
+    cfg: MetaModelConfig,
+    seed: int = 0,
+    task_params: np.ndarray | None = None,
 ) -> MetaModel:
     """A fresh :class:`MetaModel` initialized from ``seed``, normalizers fitted on ``data``."""
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         model = MetaModel(data.obs_dim, action_dim, data.discrete, cfg)
     model.fit_normalizers(data.obs, data.action, data.next_obs, data.reward)
+    if cfg.encoder == "oracle":
+        if task_params is None or task_params.shape[1] != cfg.latent_dim:
+            raise ValueError("the oracle needs (T, latent_dim) true task parameters")
+        model.task_norm.fit(task_params)
     return model
 
 
@@ -98,11 +115,18 @@ class Trainer:
     A checkpoint is one dict (:meth:`state_dict`), loadable with ``torch.load(weights_only=True)``.
     """
 
-    def __init__(self, model: MetaModel, data: Transitions, cfg: TrainConfig, device: str = "cpu"):
+    def __init__(
+        self,
+        model: MetaModel,
+        data: Transitions,
+        cfg: TrainConfig,
+        device: str = "cpu",
+        task_params: np.ndarray | None = None,
+    ):
         if cfg.batch_size % cfg.transitions_per_trajectory:
             raise ValueError("batch_size must be a multiple of transitions_per_trajectory")
         self.model, self.cfg, self.device = model.to(device), cfg, device
-        self.sampler = ContextSampler(data, model.cfg.context_length, device)
+        self.sampler = ContextSampler(data, model.cfg.context_length, device, task_params)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         self.rng = np.random.default_rng(cfg.seed)
         self.step = 0

@@ -108,3 +108,26 @@ def test_split_decoder_equals_the_concatenated_decoder():
     split = model.decoder.forward_split(z, sa)
     for a, b in zip(full, split):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_each_task_inference_switch_trains_and_the_oracle_beats_a_wrong_parameter():
+    import dataclasses
+
+    thetas = [-1.0, -0.5, 0.5, 1.0]
+    data = toy_data(thetas, episodes=10)
+    _, lengths = data.episode_bounds()
+    task = np.repeat(np.repeat(np.array(thetas, np.float32), 10), lengths)[:, None]
+    mlp_cfg = dataclasses.replace(SMALL, encoder="mlp")
+    mlp_model = build_model(data, 2, mlp_cfg)
+    losses = Trainer(mlp_model, data, TrainConfig(steps=20, batch_size=64)).run(log_every=10)
+    assert np.isfinite(losses[-1]["total"])
+    oracle_cfg = dataclasses.replace(SMALL, encoder="oracle", latent_dim=1)
+    oracle = build_model(data, 2, oracle_cfg, task_params=task)
+    Trainer(oracle, data, TrainConfig(steps=400, batch_size=128, lr=1e-3), task_params=task).run()
+    obs, act, nxt = (torch.as_tensor(getattr(data, k)) for k in ("obs", "action", "next_obs"))
+    with torch.no_grad():
+        true_z = oracle.oracle_latent(torch.as_tensor(task))
+        wrong_z = oracle.oracle_latent(torch.as_tensor(-task))  # the opposite parameter
+        right = float(((oracle.next_obs(true_z, obs, act) - nxt) ** 2).mean())
+        wrong = float(((oracle.next_obs(wrong_z, obs, act) - nxt) ** 2).mean())
+    assert right < 0.25 * wrong, (right, wrong)

@@ -211,3 +211,15 @@ def test_replay_mode_keeps_each_tasks_own_training_experience(tmp_path, tiny_doc
     assert len(train) == 5 and all(t["episodes"] == 4 for t in train)
     for _, data in load_split(ctx, "test"):
         assert data.num_episodes == 2  # validated: every episode chains
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "oracle"])
+def test_task_inference_switches_run_from_a_pipeline(tmp_path, tiny_doc, encoder):
+    from pipelines.runner import run_pipeline
+
+    tiny_doc["model"]["encoder"] = encoder
+    spec = spec_from_dict(tiny_doc)
+    if encoder == "oracle":
+        assert spec.model.latent_dim == 1  # the one parameter, force
+    result = run_pipeline(spec, Lake(tmp_path / "lake"), reporter=Reporter(enabled=False))
+    assert all(math.isfinite(r["prediction_error"]["mean"]) for r in result.results)
