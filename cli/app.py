@@ -102,9 +102,9 @@ def _fmt(s: dict) -> str:
 
 def print_results(results: list[dict]) -> None:
     table = Table(title="PLDMM on the test dynamics")
-    has_ppo = any("ppo_return" in r for r in results)
+    extra = [f for f in ("ppo_return", "combo_return") if any(f in r for r in results)]
     cols = ["param", "range", "prediction error", "per-step error", "MPC return"]
-    for col in cols + (["PPO return"] if has_ppo else []):
+    for col in cols + [f.split("_")[0].upper() + " return" for f in extra]:
         table.add_column(col, justify="right")
     for r in results:
         row = [
@@ -114,7 +114,7 @@ def print_results(results: list[dict]) -> None:
             _fmt(r["prediction_error_per_step"]),
             _fmt(r["mpc_return"]),
         ]
-        table.add_row(*row, *([_fmt(r["ppo_return"])] if has_ppo else []))
+        table.add_row(*row, *[_fmt(r[f]) for f in extra])
     out.print(table)
 
 
@@ -182,6 +182,7 @@ for _stage, _doc in {
     "adapt": "Infer K fixed latents per test task from its K test trajectories.",
     "evaluate": "Prediction error (§5.3) and MPC return (§5.4) on every test task.",
     "ppo": "Train PPO inside each test task's personalized model; evaluate it in the true env.",
+    "combo": "COMBO per test task with the personalized model; evaluate it in the true env.",
 }.items():
     _stage_command(_stage, _doc)
 

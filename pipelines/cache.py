@@ -21,7 +21,15 @@ from .spec import PipelineSpec
 KEY_LENGTH = 24  # hex digits kept in folder names (96 bits)
 
 # Bump a stage's version when its code changes what it writes.
-STAGE_VERSIONS = {"behavior": 1, "collect": 1, "train": 1, "adapt": 1, "evaluate": 1, "ppo": 1}
+STAGE_VERSIONS = {
+    "behavior": 1,
+    "collect": 1,
+    "train": 1,
+    "adapt": 1,
+    "evaluate": 1,
+    "ppo": 1,
+    "combo": 1,
+}
 STAGES = tuple(STAGE_VERSIONS)
 KINDS = {
     "behavior": "policies",
@@ -30,6 +38,7 @@ KINDS = {
     "adapt": "adapted",
     "evaluate": "evals",
     "ppo": "policies",
+    "combo": "policies",
 }
 _LIBS = {
     "behavior": ("torch", "stable-baselines3", "gymnasium"),
@@ -38,6 +47,7 @@ _LIBS = {
     "adapt": ("torch",),
     "evaluate": ("torch", "gymnasium", "numpy"),
     "ppo": ("torch", "stable-baselines3", "gymnasium", "numpy"),
+    "combo": ("torch", "gymnasium", "numpy"),
 }
 
 
@@ -99,4 +109,7 @@ def plan(spec: PipelineSpec) -> dict[str, StageKey]:
     )
     if spec.ppo is not None:
         keys["ppo"] = stage_key("ppo", {**fam, **spec.ppo.to_dict()}, {"adapt": keys["adapt"].key})
+    if spec.combo is not None:  # it evaluates with [evaluate]'s episode budget
+        config = {**fam, **spec.combo.to_dict(), "evaluate": spec.evaluate.to_dict()}
+        keys["combo"] = stage_key("combo", config, {"adapt": keys["adapt"].key})
     return keys

@@ -33,7 +33,7 @@ class RunResult:
                     "prediction_error": r["prediction_error"],
                     "prediction_error_per_step": r["prediction_error_per_step"],
                     "mpc_return": r["mpc_return"],
-                    **({"ppo_return": r["ppo_return"]} if "ppo_return" in r else {}),
+                    **{f: r[f] for f in ("ppo_return", "combo_return") if f in r},
                 }
                 for r in self.results
             ],
@@ -55,9 +55,11 @@ def run_pipeline(
         )
     k = ctx.keys["evaluate"]
     results = [dict(r) for r in lake.get(k.kind, k.key).metrics["results"]]
-    if "ppo" in ctx.keys:  # result rows gain the policy's return in the true env
-        k = ctx.keys["ppo"]
-        ppo = {r["task_id"]: r["ppo_return"] for r in lake.get(k.kind, k.key).metrics["results"]}
-        for r in results:
-            r["ppo_return"] = ppo[r["task_id"]]
+    for stage in ("ppo", "combo"):  # result rows gain each policy's return in the true env
+        if stage in ctx.keys:
+            k = ctx.keys[stage]
+            field = f"{stage}_return"
+            got = {r["task_id"]: r[field] for r in lake.get(k.kind, k.key).metrics["results"]}
+            for r in results:
+                r[field] = got[r["task_id"]]
     return RunResult(outcomes, results)

@@ -26,6 +26,7 @@ from pldmm_offline.behavior import (
     default_hyperparams,
 )
 from pldmm_offline.collection import QUALITIES, CollectConfig
+from pldmm_offline.combo import COMBOConfig
 from pldmm_offline.evaluation import EvaluateConfig
 from pldmm_offline.families import get_family
 from pldmm_offline.model import MetaModelConfig
@@ -42,7 +43,10 @@ SECTIONS: dict[str, type] = {
     "adapt": AdaptConfig,
     "evaluate": EvaluateConfig,
 }
-OPTIONAL_SECTIONS: dict[str, type] = {"ppo": PPOConfig}  # a stage runs when its table is given
+OPTIONAL_SECTIONS: dict[str, type] = {
+    "ppo": PPOConfig,
+    "combo": COMBOConfig,
+}  # a stage runs when its table is given
 PIPELINE_KEYS = {"name": str, "family": str, "seed": int, "device": str, "dataset": str}
 
 
@@ -60,6 +64,7 @@ class PipelineSpec:
     adapt: AdaptConfig
     evaluate: EvaluateConfig
     ppo: PPOConfig | None = None
+    combo: COMBOConfig | None = None
 
 
 def _coerce(where: str, value, annotation):

@@ -29,6 +29,8 @@ from lake.transitions import read_task, write_any
 from pldmm_offline.adaptation import PersonalizedModel, adapt
 from pldmm_offline.behavior import BehaviorPolicy, train_behavior
 from pldmm_offline.collection import collect_replay, collect_task, epsilon_of
+from pldmm_offline.combo import COMBO, train_combo
+from pldmm_offline.combo import Batch as ComboBatch
 from pldmm_offline.data import DataError, Transitions
 from pldmm_offline.evaluation import Summary, episode_returns, mpc_return, prediction_error
 from pldmm_offline.families import TaskFamily, get_family, task_label
@@ -403,6 +405,92 @@ def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
     w.metrics = {"results": [{k: r[k] for k in ("task_id", "ppo_return")} for r in results]}
 
 
+# ----- combo ------------------------------------------------------------------------------
+def _real_batch(fam: TaskFamily, params: dict, data: Transitions, relabel: bool) -> ComboBatch:
+    obs, act, nxt = (torch.as_tensor(getattr(data, k)) for k in ("obs", "action", "next_obs"))
+    if relabel:  # another task's transitions: the test task's known reward and termination
+        reward = fam.reward_fn_for(params)(obs, act, nxt)
+        done = fam.termination_fn(obs, act, nxt).float()
+    else:
+        reward = torch.as_tensor(data.reward)
+        done = torch.as_tensor(data.terminated).float()
+    return ComboBatch(obs, act, reward, nxt, done)
+
+
+def stage_combo(ctx: StageContext, w: ArtifactWriter) -> None:
+    """COMBO per test task with the personalized model (§4.3), evaluated in the true env."""
+    cfg, fam = ctx.spec.combo, ctx.family
+    space = fam.env(fam.nominal).action_space
+    if not isinstance(space, gym.spaces.Box):
+        raise PipelineError(f"COMBO needs continuous actions; {fam.name} has {space}")
+    models = load_personalized(ctx)
+    train_parts = load_split(ctx, "train") if cfg.use_train_data else []
+    work = ctx.lake.work_dir(ctx.keys["combo"].kind, ctx.keys["combo"].key)
+    results = []
+    for i, (task, data) in enumerate(load_split(ctx, "test")):
+        tid, params = task["task_id"], task["params"]
+        parts = [_real_batch(fam, params, data, relabel=False)]
+        parts += [_real_batch(fam, params, d, relabel=True) for _, d in train_parts]
+        real = ComboBatch(*(torch.cat([getattr(p, f) for p in parts]) for f in ComboBatch._fields))
+        run_cfg = dataclasses.replace(cfg, seed=_seed(cfg.seed, i))
+        combo = COMBO(
+            models[tid],
+            real,
+            fam.reward_fn_for(params),
+            fam.termination_fn,
+            space.low,
+            space.high,
+            run_cfg,
+        )
+        ckpt = work / f"{tid}.pt"
+        if ckpt.is_file():
+            combo.load_state_dict(torch.load(ckpt, weights_only=True))
+            ctx.reporter.log(f"combo: {tid} resuming at gradient step {combo.step}")
+
+        def save(c: COMBO, ckpt=ckpt) -> None:
+            tmp = ckpt.with_suffix(".tmp")
+            torch.save(c.state_dict(), tmp)
+            os.replace(tmp, ckpt)
+
+        def evaluate(c: COMBO, params=params, i=i) -> float:
+            returns = episode_returns(
+                fam,
+                params,
+                c.act,
+                cfg.eval_episodes,
+                _seed(cfg.seed, i, 3),
+                ctx.spec.evaluate.max_episode_steps or None,
+            )
+            return float(returns.mean())
+
+        with ctx.reporter.bar(f"combo: {tid}", cfg.steps) as bar:
+            bar.update(combo.step)
+            curve = train_combo(combo, evaluate, save, bar.update)
+        torch.save(combo.actor.state_dict(), w.file(f"combo-{tid}.pt"))
+        ev = ctx.spec.evaluate
+        ret, per_repeat = mpc_return(
+            fam,
+            params,
+            combo.act,
+            ev.mpc_episodes,
+            ev.mpc_repeats,
+            _seed(cfg.seed, i, 2),
+            ev.max_episode_steps or None,
+        )
+        results.append(
+            {
+                "task_id": tid,
+                "params": params,
+                "combo_return": ret.to_dict(),
+                "combo_returns": per_repeat.tolist(),
+                "learning_curve": curve,
+                "model_transitions_dropped": combo.dropped,
+            }
+        )
+    w.file("results.json").write_text(json.dumps(results, indent=2))
+    w.metrics = {"results": [{k: r[k] for k in ("task_id", "combo_return")} for r in results]}
+
+
 STAGE_FUNCTIONS: dict[str, Callable[[StageContext, ArtifactWriter], None]] = {
     "behavior": stage_behavior,
     "collect": stage_collect,
@@ -410,6 +498,7 @@ STAGE_FUNCTIONS: dict[str, Callable[[StageContext, ArtifactWriter], None]] = {
     "adapt": stage_adapt,
     "evaluate": stage_evaluate,
     "ppo": stage_ppo,
+    "combo": stage_combo,
 }
 assert tuple(STAGE_FUNCTIONS) == STAGES
 
@@ -426,7 +515,7 @@ def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcom
     if stage not in ctx.keys:
         why = (
             f"add a [{stage}] table to the pipeline file"
-            if stage == "ppo"
+            if stage in ("ppo", "combo")
             else f"it trains on the imported dataset {ctx.spec.dataset}"
         )
         raise PipelineError(f"stage {stage!r} does not run in this pipeline: {why}")

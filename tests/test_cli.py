@@ -12,11 +12,17 @@ from cli.app import app
 runner = CliRunner()
 
 
+def toml_value(v):
+    if isinstance(v, dict):  # an inline table
+        return "{" + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + "}"
+    return json.dumps(v)
+
+
 def write_pipeline(path, doc):
     lines = []
     for section, table in doc.items():
         lines.append(f"[{section}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in table.items()]
+        lines += [f"{k} = {toml_value(v)}" for k, v in table.items()]
     path.write_text("\n".join(lines) + "\n")
     tomllib.loads(path.read_text())  # the helper itself must write valid TOML
     return str(path)
@@ -167,3 +173,50 @@ def test_ppo_stage_adds_ppo_return_to_the_results(tmp_path, tiny_doc):
     plain = write_pipeline(tmp_path / "plain.toml", tiny_doc)
     r = runner.invoke(app, ["ppo", plain, "--lake", str(tmp_path / "lake")])
     assert r.exit_code == 2 and "add a [ppo] table" in r.stderr
+
+
+def test_combo_stage_on_a_continuous_family(tmp_path, tiny_doc):
+    import dataclasses
+
+    from pldmm_offline.families import get_family, register_family
+
+    full = get_family("point_robot")  # the same env, 2 training tasks and 1 test task
+    small = dataclasses.replace(
+        full,
+        name="point_robot_small",
+        gym_id=None,
+        train_tasks=full.train_tasks[:2],
+        test_tasks=full.test_tasks[:1],
+    )
+    register_family(small, replace=True)
+    tiny_doc["pipeline"]["family"] = "point_robot_small"
+    tiny_doc["behavior"] = {
+        "timesteps": 200,
+        "eval_episodes": 1,
+        "hyperparams": {"learning_starts": 10_000},  # no SAC updates: a smoke test
+    }
+    tiny_doc["collect"] = {"train_trajectories": 2, "test_trajectories": 2}
+    tiny_doc["evaluate"].update(
+        elites=4, iterations=1, prediction_repeats=1, mpc_episodes=1, mpc_repeats=1
+    )
+    tiny_doc["combo"] = {
+        "steps": 20,
+        "batch_size": 32,
+        "hidden": 16,
+        "layers": 2,
+        "rollout_batch": 16,
+        "rollout_every": 10,
+        "eval_every": 10,
+        "eval_episodes": 1,
+        "use_train_data": True,
+    }
+    pipe = write_pipeline(tmp_path / "combo.toml", tiny_doc)
+    r = runner.invoke(app, ["run", pipe, "--lake", str(tmp_path / "lake"), "--json", "-q"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert len(doc["results"]) == 1
+    assert all(math.isfinite(row["combo_return"]["mean"]) for row in doc["results"])
+    shown = runner.invoke(
+        app, ["lake", "show", doc["stages"]["combo"]["key"], "--lake", str(tmp_path / "lake")]
+    )
+    assert json.loads(shown.stdout)["kind"] == "policies"

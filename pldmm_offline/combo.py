@@ -1,0 +1,355 @@
+"""COMBO (Yu et al., 2021) with the personalized model in place of a single-task learned model
+(paper §4.3: "we replace the prediction model T̂θ(s'|s,a) ... with the PLDMM").
+
+Written by hand: no maintained library implements COMBO on top of a user-supplied model. The
+update reads in the paper's order:
+
+1. **Model rollouts.** Every ``rollout_every`` steps, ``rollout_batch`` states are drawn from
+   the real data and rolled ``rollout_length`` steps with the current policy through the K
+   personalized models (one random member per row and step), with the task's known reward and
+   termination. A rollout stops, and its last step is dropped, where the model leaves the
+   data's support: the K members disagree by more than ``max_disagreement`` (max over state
+   dimensions of their std, in units of the data's per-dimension std), a state leaves the
+   data's range widened by ``support_margin`` of its spread, or a value is not finite. So NaN
+   or runaway predictions never reach the critics.
+2. **Critics** (twin, with targets): the Bellman error on a batch that is ``real_ratio`` real and
+   the rest model data, plus the conservative penalty
+   ``beta · (E_{s~model}[log Σ_a exp Q(s, a)] − E_{(s,a)~real}[Q(s, a)])``, the log-sum-exp
+   estimated by importance sampling with uniform actions and policy actions at s and s'
+   (CQL(H)), as in COMBO's reference implementation.
+3. **Actor** (tanh-Gaussian SAC) and the **entropy temperature** (automatic tuning to
+   ``-dim(A)``).
+
+Defaults follow COMBO's paper and code (HalfCheetah: beta = 0.5 for medium data, rollout length
+5, real ratio 0.5, critic lr 3e-4, actor lr 1e-4, 3×256 networks); every knob is configurable.
+
+What COMBO sees for a test task: the K test trajectories (the only real data of that task),
+and with ``use_train_data`` also the training tasks' transitions, relabelled with the test
+task's known reward: they cover far more of the state space, and the personalized model, not
+those transitions, decides the dynamics of the model rollouts.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .adaptation import PersonalizedModel
+from .families.base import RewardFn, TerminationFn
+from .model import mlp
+
+
+@dataclass(frozen=True)
+class COMBOConfig:
+    """COMBO's knobs; defaults from Yu et al. (2021), HalfCheetah."""
+
+    steps: int = 100_000  # gradient steps
+    batch_size: int = 256
+    hidden: int = 256  # width of the 3-layer actor and critics
+    layers: int = 3
+    actor_lr: float = 1e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 1e-4
+    gamma: float = 0.99
+    tau: float = 0.005  # target critic smoothing
+    beta: float = 0.5  # conservative weight
+    num_action_samples: int = 10  # per kind (uniform, policy at s, policy at s') in the LSE
+    real_ratio: float = 0.5  # f
+    rollout_length: int = 5  # h
+    rollout_batch: int = 5000  # start states per rollout round
+    rollout_every: int = 1000  # gradient steps between rollout rounds
+    model_buffer: int = 500_000  # model transitions kept (FIFO)
+    max_disagreement: float = 2.0  # member std / data std above which a rollout stops
+    support_margin: float = 0.5  # allowed excursion beyond the data's range, in its spread
+    use_train_data: bool = False
+    checkpoint_every: int = 5000
+    eval_every: int = 5000  # gradient steps between evaluations in the true env
+    eval_episodes: int = 5  # per evaluation point of the learning curve
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor  # (B, S)
+    action: torch.Tensor  # (B, A), in [-1, 1] (the actor's scale)
+    reward: torch.Tensor  # (B,)
+    next_obs: torch.Tensor  # (B, S)
+    done: torch.Tensor  # (B,) float: 1 where the transition terminated
+
+
+class Buffer:
+    """A FIFO column buffer sampled by vectorized indexing."""
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int) -> None:
+        self.capacity, self.size, self.pos = capacity, 0, 0
+        self.obs = torch.zeros(capacity, obs_dim)
+        self.action = torch.zeros(capacity, action_dim)
+        self.reward = torch.zeros(capacity)
+        self.next_obs = torch.zeros(capacity, obs_dim)
+        self.done = torch.zeros(capacity)
+
+    def add(self, b: Batch) -> None:
+        n = b.obs.shape[0]
+        if n == 0:
+            return
+        idx = (self.pos + torch.arange(n)) % self.capacity
+        for name in Batch._fields:
+            getattr(self, name)[idx] = getattr(b, name)
+        self.pos = int((self.pos + n) % self.capacity)
+        self.size = min(self.size + n, self.capacity)
+
+    def sample(self, n: int, generator: torch.Generator) -> Batch:
+        idx = torch.randint(self.size, (n,), generator=generator)
+        return Batch(*(getattr(self, name)[idx] for name in Batch._fields))
+
+
+class Actor(nn.Module):
+    """Tanh-Gaussian policy on [-1, 1]^A."""
+
+    def __init__(self, obs_dim: int, action_dim: int, cfg: COMBOConfig) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, cfg.hidden, cfg.layers, 2 * action_dim)
+
+    def forward(self, obs: torch.Tensor, deterministic: bool = False):
+        """obs (B, S) -> actions (B, A) in [-1, 1] and their log-probabilities (B,)."""
+        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        log_std = log_std.clamp(-5.0, 2.0)
+        u = mean if deterministic else mean + torch.randn_like(mean) * log_std.exp()
+        a = torch.tanh(u)
+        logp = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+        logp = (logp - torch.log(1 - a.pow(2) + 1e-6)).sum(-1)
+        return a, logp
+
+
+class TwinQ(nn.Module):
+    def __init__(self, obs_dim: int, action_dim: int, cfg: COMBOConfig) -> None:
+        super().__init__()
+        self.q1 = mlp(obs_dim + action_dim, cfg.hidden, cfg.layers, 1)
+        self.q2 = mlp(obs_dim + action_dim, cfg.hidden, cfg.layers, 1)
+
+    def forward(self, obs, action) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([obs, action], dim=-1)
+        return self.q1(x)[..., 0], self.q2(x)[..., 0]
+
+
+class COMBO:
+    """COMBO over a :class:`PersonalizedModel` for a box action space [low, high]^A.
+
+    ``real`` holds the real transitions (actions in env units); rewards of model rollouts come
+    from ``reward_fn``, terminations from ``termination_fn`` (both in env units).
+    """
+
+    def __init__(
+        self,
+        personalized: PersonalizedModel,
+        real: Batch,
+        reward_fn: RewardFn,
+        termination_fn: TerminationFn,
+        low: np.ndarray,
+        high: np.ndarray,
+        cfg: COMBOConfig,
+    ) -> None:
+        self.pm, self.cfg = personalized, cfg
+        self.reward_fn, self.termination_fn = reward_fn, termination_fn
+        self.low = torch.as_tensor(low, dtype=torch.float32)
+        self.high = torch.as_tensor(high, dtype=torch.float32)
+        s, a = real.obs.shape[1], real.action.shape[1]
+        self.action_dim = a
+        torch.manual_seed(cfg.seed)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.real = Buffer(real.obs.shape[0], s, a)
+        self.real.add(real._replace(action=self.to_unit(real.action)))
+        self.model_data = Buffer(cfg.model_buffer, s, a)
+        states = torch.cat([real.obs, real.next_obs])
+        self.obs_low, self.obs_high = states.min(0).values, states.max(0).values
+        self.obs_std = states.std(0).clamp_min(1e-6)
+        self.actor = Actor(s, a, cfg)
+        self.critic = TwinQ(s, a, cfg)
+        self.target = TwinQ(s, a, cfg)
+        self.target.load_state_dict(self.critic.state_dict())
+        self.log_alpha = torch.zeros(1, requires_grad=True)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.step = 0
+        self.dropped = 0  # model transitions rejected by the support checks
+
+    # ----- action scaling ------------------------------------------------------------------
+    def to_unit(self, action: torch.Tensor) -> torch.Tensor:
+        return (2 * (action - self.low) / (self.high - self.low) - 1).clamp(-1, 1)
+
+    def to_env(self, unit: torch.Tensor) -> torch.Tensor:
+        return self.low + (unit + 1) * (self.high - self.low) / 2
+
+    # ----- 1. model rollouts ---------------------------------------------------------------
+    @torch.no_grad()
+    def rollout(self) -> int:
+        """One round of branched rollouts; returns the number of transitions added."""
+        cfg, k = self.cfg, self.pm.num_members
+        obs = self.real.sample(cfg.rollout_batch, self.generator).obs
+        added = 0
+        span = self.obs_high - self.obs_low
+        lo, hi = self.obs_low - cfg.support_margin * span, self.obs_high + cfg.support_margin * span
+        for _ in range(cfg.rollout_length):
+            unit, _ = self.actor(obs)
+            act = self.to_env(unit)
+            members = self.pm.members_step(
+                obs[:, None].expand(-1, k, -1), act[:, None].expand(-1, k, -1)
+            )  # (B, K, S)
+            pick = torch.randint(k, (obs.shape[0],), generator=self.generator)
+            nxt = members[torch.arange(obs.shape[0]), pick]
+            disagreement = (members.std(dim=1) / self.obs_std).amax(dim=-1)
+            ok = torch.isfinite(members).all(dim=(1, 2)) & (disagreement <= cfg.max_disagreement)
+            ok &= ((nxt >= lo) & (nxt <= hi)).all(dim=-1)
+            self.dropped += int((~ok).sum())
+            obs, act, nxt, unit = obs[ok], act[ok], nxt[ok], unit[ok]
+            if obs.shape[0] == 0:
+                break
+            reward = self.reward_fn(obs, act, nxt)
+            done = self.termination_fn(obs, act, nxt)
+            self.model_data.add(Batch(obs, unit, reward, nxt, done.float()))
+            added += obs.shape[0]
+            obs = nxt[~done]
+            if obs.shape[0] == 0:
+                break
+        return added
+
+    # ----- 2 + 3. one gradient step --------------------------------------------------------
+    def _q_lse(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """Importance-sampled log Σ_a exp Q(s, a) per critic: (2, B)."""
+        n, b, a_dim = self.cfg.num_action_samples, obs.shape[0], self.action_dim
+        rep = obs.repeat_interleave(n, 0)
+        rep_next = next_obs.repeat_interleave(n, 0)
+        uniform = torch.rand(b * n, a_dim, generator=self.generator) * 2 - 1
+        with torch.no_grad():
+            pi_s, logp_s = self.actor(rep)
+            pi_next, logp_next = self.actor(rep_next)
+        log_uniform = a_dim * math.log(0.5)
+        terms = []
+        for act, logp in (
+            (uniform, torch.full((b * n,), log_uniform)),
+            (pi_s, logp_s),
+            (pi_next, logp_next),
+        ):
+            q1, q2 = self.critic(rep, act)
+            terms.append(torch.stack([q1 - logp, q2 - logp]).reshape(2, b, n))
+        return torch.logsumexp(torch.cat(terms, dim=-1), dim=-1)
+
+    def update(self) -> dict:
+        cfg = self.cfg
+        if self.step % cfg.rollout_every == 0:
+            self.rollout()
+        n_real = int(cfg.batch_size * cfg.real_ratio) if self.model_data.size else cfg.batch_size
+        real = self.real.sample(n_real, self.generator)
+        parts = [real]
+        if self.model_data.size and n_real < cfg.batch_size:
+            model = self.model_data.sample(cfg.batch_size - n_real, self.generator)
+            parts.append(model)
+        batch = Batch(*(torch.cat([getattr(p, f) for p in parts]) for f in Batch._fields))
+        alpha = self.log_alpha.exp().detach()
+        # critics: Bellman error on the mixed batch + the conservative penalty
+        with torch.no_grad():
+            next_a, next_logp = self.actor(batch.next_obs)
+            t1, t2 = self.target(batch.next_obs, next_a)
+            target = batch.reward + cfg.gamma * (1 - batch.done) * (
+                torch.min(t1, t2) - alpha * next_logp
+            )
+        q1, q2 = self.critic(batch.obs, batch.action)
+        bellman = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        penalty_states = parts[-1] if len(parts) > 1 else real  # d_model (COMBO's rho)
+        lse = self._q_lse(penalty_states.obs, penalty_states.next_obs).mean(dim=1)  # (2,)
+        rq1, rq2 = self.critic(real.obs, real.action)
+        data_q = torch.stack([rq1.mean(), rq2.mean()])
+        penalty = (lse - data_q).sum()
+        critic_loss = bellman + cfg.beta * penalty
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        # actor and temperature (SAC)
+        a, logp = self.actor(batch.obs)
+        qa1, qa2 = self.critic(batch.obs, a)
+        actor_loss = (alpha * logp - torch.min(qa1, qa2)).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        alpha_loss = -(self.log_alpha * (logp.detach() - self.action_dim)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        with torch.no_grad():
+            for p, tp in zip(self.critic.parameters(), self.target.parameters(), strict=True):
+                tp.mul_(1 - cfg.tau).add_(cfg.tau * p)
+        self.step += 1
+        return {
+            "critic": float(bellman),
+            "penalty": float(penalty),
+            "actor": float(actor_loss),
+            "alpha": float(alpha),
+        }
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic actions in env units for evaluation: obs (E, S) -> (E, A)."""
+        with torch.no_grad():
+            return self.to_env(self.actor(obs, deterministic=True)[0])
+
+    # ----- checkpoints ---------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "target": self.target.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "alpha_opt": self.alpha_opt.state_dict(),
+            "step": self.step,
+            "generator": self.generator.get_state(),
+            "meta": json.dumps({"dropped": self.dropped}),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a checkpoint. The model-rollout buffer is not saved: it refills at the next
+        rollout round."""
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.target.load_state_dict(state["target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        self.step = int(state["step"])
+        self.generator.set_state(state["generator"])
+        self.dropped = json.loads(state["meta"])["dropped"]
+
+
+def train_combo(
+    combo: COMBO,
+    evaluate: Callable[[COMBO], float] | None = None,
+    on_checkpoint: Callable[[COMBO], None] | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> list[dict]:
+    """Run ``combo`` to ``cfg.steps``; the learning curve rows hold the return in the true env
+    (``evaluate``) every ``eval_every`` gradient steps."""
+    cfg, curve = combo.cfg, []
+    while combo.step < cfg.steps:
+        losses = combo.update()
+        if on_progress is not None:
+            on_progress(combo.step)
+        if evaluate is not None and (combo.step % cfg.eval_every == 0 or combo.step == cfg.steps):
+            curve.append({"gradient_steps": combo.step, "return": evaluate(combo), **losses})
+        if on_checkpoint is not None and (
+            combo.step % cfg.checkpoint_every == 0 or combo.step == cfg.steps
+        ):
+            on_checkpoint(combo)
+    return curve
