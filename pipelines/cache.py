@@ -107,9 +107,11 @@ def plan(spec: PipelineSpec) -> dict[str, StageKey]:
     keys["evaluate"] = stage_key(
         "evaluate", {**fam, **spec.evaluate.to_dict()}, {"adapt": keys["adapt"].key}
     )
+    # ppo and combo evaluate in the true env with [evaluate]'s episode horizon
     if spec.ppo is not None:
-        keys["ppo"] = stage_key("ppo", {**fam, **spec.ppo.to_dict()}, {"adapt": keys["adapt"].key})
-    if spec.combo is not None:  # it evaluates with [evaluate]'s episode budget
+        config = {**fam, **spec.ppo.to_dict(), "evaluate": spec.evaluate.to_dict()}
+        keys["ppo"] = stage_key("ppo", config, {"adapt": keys["adapt"].key})
+    if spec.combo is not None:
         config = {**fam, **spec.combo.to_dict(), "evaluate": spec.evaluate.to_dict()}
         keys["combo"] = stage_key("combo", config, {"adapt": keys["adapt"].key})
     return keys

@@ -391,6 +391,7 @@ def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
             cfg.eval_episodes,
             cfg.eval_repeats,
             _seed(cfg.seed, i, 2),
+            ctx.spec.evaluate.max_episode_steps or None,
         )
         results.append(
             {
