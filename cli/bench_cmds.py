@@ -1,0 +1,118 @@
+"""`pldmm bench …`: benchmarks of the hot loops (numbers for notes and docs, never tests)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import gymnasium as gym
+import numpy as np
+import typer
+
+from lake.bench import storage_benchmark
+from pipelines.errors import PipelineError
+from pldmm_offline.bench import (
+    behavior_benchmark,
+    collection_benchmark,
+    mpc_benchmark,
+    paper_model,
+    train_benchmark,
+)
+from pldmm_offline.families import get_family
+from pldmm_offline.planning import CEMConfig
+
+from .common import bench_app, guarded, print_json, print_metrics
+
+
+def _bench_shapes(setting: str):
+    family = get_family(setting)
+    env = family.env(family.nominal)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    space = env.action_space
+    env.close()
+    return obs_dim, space
+
+
+SettingOpt = Annotated[str, typer.Option("--setting", help="A family name, e.g. halfcheetah_mass.")]
+
+
+@bench_app.command("train")
+@guarded
+def bench_train(
+    setting: SettingOpt = "halfcheetah_mass",
+    steps: Annotated[int, typer.Option(help="Timed steps of the fast path.")] = 100,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Meta-model training steps/s at the paper's configuration for SETTING (Table 7/8), and
+    the naive reference (contexts encoded per target transition) in the same run."""
+    obs_dim, space = _bench_shapes(setting)
+    if not isinstance(space, gym.spaces.Box):
+        raise PipelineError("bench train uses continuous actions; pick a MuJoCo setting")
+    result = {
+        "setting": setting,
+        **train_benchmark(obs_dim, space.shape[0], paper_model(setting), steps=steps),
+    }
+    print_json(result) if as_json else print_metrics(f"bench {result['setting']}", result)
+
+
+@bench_app.command("mpc")
+@guarded
+def bench_mpc(
+    setting: SettingOpt = "halfcheetah_mass",
+    episodes: Annotated[int, typer.Option(help="Parallel episodes planned at once.")] = 1,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """CEM planning cost per action at CaDM/PerSim settings (h 30, 200 candidates, 50 elites,
+    5 iterations) over K = 5 members, against this machine's fp32 matmul rate."""
+    obs_dim, space = _bench_shapes(setting)
+    if not isinstance(space, gym.spaces.Box):
+        raise PipelineError("bench mpc measures CEM; pick a setting with continuous actions")
+    result = {
+        "setting": setting,
+        **mpc_benchmark(
+            obs_dim, space.shape[0], paper_model(setting), CEMConfig(), episodes=episodes
+        ),
+    }
+    print_json(result) if as_json else print_metrics(f"bench {result['setting']}", result)
+
+
+@bench_app.command("collect")
+@guarded
+def bench_collect(
+    setting: SettingOpt = "halfcheetah_mass",
+    trajectories: Annotated[int, typer.Option(help="Parallel episodes collected.")] = 16,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """ε-mixed collection throughput (behavior policy included) next to raw gymnasium stepping
+    with random actions, measured in the same run."""
+    result = {"setting": setting, **collection_benchmark(get_family(setting), trajectories)}
+    print_json(result) if as_json else print_metrics(f"bench {result['setting']}", result)
+
+
+@bench_app.command("behavior")
+@guarded
+def bench_behavior(
+    setting: SettingOpt = "halfcheetah_mass",
+    algo: Annotated[str, typer.Option(help="dqn | ppo | sac")] = "sac",
+    timesteps: Annotated[int, typer.Option(help="Training budget in env steps.")] = 20_000,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Wall time and return reached by one behavior-policy budget on the nominal task."""
+    result = {"setting": setting, **behavior_benchmark(get_family(setting), algo, timesteps)}
+    print_json(result) if as_json else print_metrics(f"bench {result['setting']}", result)
+
+
+@bench_app.command("lake")
+@guarded
+def bench_lake(
+    transitions: Annotated[
+        int, typer.Option(help="Rows of the HalfCheetah-shaped dataset.")
+    ] = 500_000,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Parquet against HDF5: write/read throughput and size on disk against raw arrays."""
+    result = {"setting": "halfcheetah-shaped", **storage_benchmark(transitions)}
+    if as_json:
+        print_json(result)
+        return
+    for fmt in ("parquet", "hdf5"):
+        print_metrics(f"bench lake: {fmt}", result[fmt])

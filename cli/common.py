@@ -1,0 +1,82 @@
+"""Shared pieces of the CLI: the Typer apps, common options, error handling, output."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from lake.errors import LakeError
+from pipelines.errors import PipelineError
+from pldmm_offline.data import DataError
+from pldmm_offline.families import UnknownFamilyError
+
+DEFAULT_LAKE = "lake-data"
+BAD_INPUT = (PipelineError, LakeError, UnknownFamilyError, DataError)
+
+app = typer.Typer(
+    name="pldmm",
+    help="PLDMM offline meta-RL: staged pipelines over a file-based lake.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+lake_app = typer.Typer(help="Inspect and share the lake.", no_args_is_help=True)
+app.add_typer(lake_app, name="lake")
+bench_app = typer.Typer(
+    help="Benchmarks of the hot loops (numbers for notes, not tests).", no_args_is_help=True
+)
+app.add_typer(bench_app, name="bench")
+out = Console()
+
+LakeOpt = Annotated[
+    str,
+    typer.Option(
+        "--lake",
+        envvar="PLDMM_LAKE",
+        help="Lake root: a folder (default ./lake-data, or $PLDMM_LAKE) or an object-store URI "
+        "such as s3://bucket/prefix.",
+    ),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a config value: section.key=value (repeatable)."),
+]
+PipelineArg = Annotated[
+    Path, typer.Argument(help="Pipeline file (TOML), e.g. pipelines/quickstart.toml.")
+]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output on stderr.")]
+
+
+def guarded(fn):
+    """Turn bad-input errors into one line on stderr and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except BAD_INPUT as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def print_json(doc) -> None:
+    sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+
+
+def print_metrics(title: str, result: dict) -> None:
+    """A two-column table of a flat result dict."""
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k, v in result.items():
+        table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
+    out.print(table)

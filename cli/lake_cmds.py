@@ -1,0 +1,164 @@
+"""`pldmm lake …`: inspect, verify, clean and share the lake."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from lake.errors import LakeError
+from lake.remote import open_lake
+from lake.store import Lake
+from pipelines.errors import PipelineError
+from pipelines.sharing import export_minari, export_parquet, import_minari, import_parquet
+
+from .common import DEFAULT_LAKE, LakeOpt, guarded, lake_app, out
+
+
+def _open_lake(lake: str) -> Lake:
+    """An existing lake (a folder or an object-store URI); never creates one."""
+    if "://" not in lake and not os.path.isdir(lake):
+        raise LakeError(f"no lake at {lake!r}")
+    return open_lake(lake, create=False)
+
+
+def _summary(a) -> dict:
+    inputs = a.manifest.get("inputs", {})
+    config = inputs.get("config", {})
+    return {
+        "kind": a.kind,
+        "key": a.key,
+        "stage": inputs.get("stage"),
+        "family": config.get("family"),
+        "tasks": sorted(a.manifest.get("row_counts", {})) if a.kind == "datasets" else [],
+        "bytes": sum(f["bytes"] for f in a.manifest["files"].values()),
+        "created": a.manifest["created"],
+    }
+
+
+@lake_app.command("ls")
+@guarded
+def lake_ls(
+    lake: LakeOpt = DEFAULT_LAKE, as_json: Annotated[bool, typer.Option("--json")] = False
+) -> None:
+    """List the committed artifacts: key, kind, family, tasks, size, created."""
+    rows = [_summary(a) for a in _open_lake(lake).list(fetch=False)]
+    if as_json:
+        sys.stdout.write(json.dumps(rows, indent=2) + "\n")
+        return
+    table = Table(title=f"lake {lake}")
+    for col in ("kind", "key", "stage", "family", "tasks", "bytes", "created"):
+        table.add_column(col)
+    for r in rows:
+        table.add_row(
+            r["kind"],
+            r["key"],
+            str(r["stage"]),
+            str(r["family"] or ""),
+            str(len(r["tasks"]) or ""),
+            str(r["bytes"]),
+            r["created"],
+        )
+    out.print(table)
+
+
+@lake_app.command("show")
+@guarded
+def lake_show(
+    key: Annotated[str, typer.Argument(help="Artifact key (a unique prefix is enough).")],
+    lake: LakeOpt = DEFAULT_LAKE,
+) -> None:
+    """Print an artifact's manifest: inputs (config, upstream keys, versions), files, row
+    counts and metrics."""
+    art = _open_lake(lake).find(key)
+    doc = {"path": str(art.path), **art.manifest}
+    if art.kind == "datasets":  # the data's provenance lives in its sidecar
+        doc["provenance"] = json.loads(art.file("tasks.json").read_text())["provenance"]
+    sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+
+
+@lake_app.command("verify")
+@guarded
+def lake_verify(
+    key: Annotated[str | None, typer.Argument(help="Only this artifact (key or prefix).")] = None,
+    lake: LakeOpt = DEFAULT_LAKE,
+) -> None:
+    """Re-hash files against their manifests; report every mismatch; exit 1 on any."""
+    store = _open_lake(lake)
+    arts = [store.find(key)] if key else store.list(fetch=False)
+    problems = store.verify(arts)
+    for line in problems:
+        typer.echo(line)
+    typer.echo(f"{len(arts)} artifacts checked, {len(problems)} problems", err=True)
+    if problems:
+        raise typer.Exit(1)
+
+
+@lake_app.command("gc")
+@guarded
+def lake_gc(
+    lake: LakeOpt = DEFAULT_LAKE,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Only list what would go.")] = False,
+) -> None:
+    """Remove temporary and orphaned folders left by killed runs (keeps resumable checkpoints).
+    Do not run it while a stage is writing to the same lake."""
+    store = _open_lake(lake)
+    for p in store.collect_garbage(dry_run=dry_run):
+        where = p if isinstance(p, str) else str(p.relative_to(store.root))
+        typer.echo(("would remove " if dry_run else "removed ") + where)
+
+
+@lake_app.command("export")
+@guarded
+def lake_export(
+    key: Annotated[str, typer.Argument(help="Dataset key (a unique prefix is enough).")],
+    out: Annotated[Path, typer.Option("--out", help="Target folder (for Minari: its root).")],
+    fmt: Annotated[str, typer.Option("--format", help="minari | parquet")] = "minari",
+    minari_format: Annotated[
+        str, typer.Option("--minari-format", help="Minari storage: hdf5 | arrow")
+    ] = "hdf5",
+    lake: LakeOpt = DEFAULT_LAKE,
+) -> None:
+    """Export a dataset: one Minari dataset per task, or a plain Parquet tree."""
+    store = _open_lake(lake)
+    if fmt == "minari":
+        for dataset_id in export_minari(store, key, out, minari_format):
+            typer.echo(dataset_id)
+    elif fmt == "parquet":
+        typer.echo(str(export_parquet(store, key, out)))
+    else:
+        raise PipelineError(f"unknown export format {fmt!r} (known: minari, parquet)")
+
+
+@lake_app.command("import")
+@guarded
+def lake_import(
+    minari_root: Annotated[
+        Path | None, typer.Option("--minari-root", help="Minari root holding the datasets.")
+    ] = None,
+    train: Annotated[
+        list[str] | None, typer.Option("--train", help="Minari id of a training task.")
+    ] = None,
+    test: Annotated[
+        list[str] | None, typer.Option("--test", help="Minari id of a test task.")
+    ] = None,
+    parquet: Annotated[
+        Path | None,
+        typer.Option("--parquet", help="A folder made by `lake export --format parquet`."),
+    ] = None,
+    lake: LakeOpt = DEFAULT_LAKE,
+) -> None:
+    """Bring a shared dataset into the lake; prints its key for `[pipeline] dataset = KEY`."""
+    store = open_lake(lake)
+    if parquet is not None:
+        key = import_parquet(store, parquet)
+    elif minari_root is not None and train and test:
+        key = import_minari(store, minari_root, train, test)
+    else:
+        raise PipelineError("give --parquet DIR, or --minari-root DIR with --train and --test ids")
+    typer.echo(key)
