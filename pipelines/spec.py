@@ -173,6 +173,12 @@ def spec_from_dict(
         {s: _build(s, cls, doc[s], seed) for s, cls in OPTIONAL_SECTIONS.items() if s in doc}
     )
     configs["behavior"] = resolve_behavior(configs["behavior"], head["family"])
+    n_train = len(get_family(head["family"]).train_tasks)
+    if configs["model"].encoder == "onehot" and configs["model"].latent_dim < n_train:
+        raise PipelineError(
+            f'[model] encoder = "onehot" needs latent_dim >= {n_train} (one code per training '
+            f"task); it is {configs['model'].latent_dim}"
+        )
     if configs["model"].encoder == "oracle":  # z is the true parameter vector
         n_params = len(get_family(head["family"]).params)
         configs["model"] = dataclasses.replace(configs["model"], latent_dim=n_params)

@@ -247,11 +247,21 @@ def stage_train(ctx: StageContext, w: ArtifactWriter) -> None:
     # per-row true task parameters, for the oracle only (PLDMM never sees them)
     params = np.concatenate([np.tile(task_vector(fam, t["params"]), (len(d), 1)) for t, d in parts])
     task_params = params if spec.model.encoder == "oracle" else None
+    # per-row training-task index, for the onehot and supervised baselines only
+    index = np.concatenate([np.full(len(d), i) for i, (_, d) in enumerate(parts)])
+    task_index = index if spec.model.encoder in ("onehot", "supervised") else None
     space = fam.env(fam.nominal).action_space
     model = build_model(
-        data, action_dim(space), spec.model, seed=spec.train.seed, task_params=task_params
+        data,
+        action_dim(space),
+        spec.model,
+        seed=spec.train.seed,
+        task_params=task_params,
+        task_index=task_index,
     )
-    trainer = Trainer(model, data, spec.train, device=spec.device, task_params=task_params)
+    trainer = Trainer(
+        model, data, spec.train, spec.device, task_params=task_params, task_index=task_index
+    )
     ckpt = ctx.lake.work_dir(ctx.keys["train"].kind, ctx.keys["train"].key) / "checkpoint.pt"
     if ckpt.is_file():
         trainer.load_state_dict(torch.load(ckpt, weights_only=True, map_location=spec.device))

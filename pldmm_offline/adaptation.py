@@ -98,6 +98,13 @@ def adapt(
             raise ValueError("the oracle adapts from the true task parameters")
         task = torch.as_tensor(task_params, dtype=torch.float32).expand(len(starts), -1)
         z = model.oracle_latent(task)
+    elif model.cfg.encoder == "onehot":  # the training code that predicts the test data best
+        codes = model.onehot_latent(torch.arange(int(model.num_codes)))  # (C, Z)
+        obs, act, nxt = cols["obs"], cols["action"], cols["next_obs"]
+        errors = torch.stack(
+            [((model.next_obs(c.expand(len(obs), -1), obs, act) - nxt) ** 2).mean() for c in codes]
+        )
+        z = codes[int(errors.argmin())].expand(len(starts), -1)
     else:
         z = model.encode(cols["obs"][rows], cols["action"][rows], cols["next_obs"][rows])  # (K, Z)
     return PersonalizedModel(model, z, cols["obs"][starts].clone())

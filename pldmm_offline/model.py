@@ -37,9 +37,12 @@ class MetaModelConfig:
     encoder_layers: int = 2  # not given in the paper
     encoder_ff_width: int = 128  # transformer feed-forward width; not given in the paper
     # task inference (§5.6): transformer (PLDMM); mlp (PLDMM-MLP of Table 3: the flattened
-    # context through 2 hidden layers of width 200); oracle (the true task parameters as z,
-    # normalized: the floor that task inference can reach; latent_dim is then their number)
-    encoder: Literal["transformer", "mlp", "oracle"] = "transformer"
+    # context through 2 hidden layers of width 200); onehot (Table 4: the training task's index
+    # as a one-hot z; an unseen task takes the training code that predicts its trajectories
+    # best); supervised (Table 4: the transformer trained first alone with the contrastive loss
+    # of Eq. 3 on task labels, then frozen); oracle (the true task parameters as z, normalized:
+    # the floor that task inference can reach; latent_dim is then their number)
+    encoder: Literal["transformer", "mlp", "onehot", "supervised", "oracle"] = "transformer"
     mlp_encoder_width: int = 200  # Table 3
 
     def to_dict(self) -> dict:
@@ -188,6 +191,7 @@ class Batch(NamedTuple):
     next_obs: torch.Tensor  # (B, T, S)
     reward: torch.Tensor  # (B, T)
     task: torch.Tensor | None = None  # (B, P) true task parameters, for the oracle only
+    task_index: torch.Tensor | None = None  # (B,) training-task index: onehot and supervised
 
 
 class Losses(NamedTuple):
@@ -220,6 +224,7 @@ class MetaModel(nn.Module):
         else:  # the oracle keeps an (unused) encoder so that checkpoints share one layout
             self.encoder = ContextEncoder(point_dim, cfg)
         self.task_norm = Normalizer(cfg.latent_dim)  # oracle: the task parameters' statistics
+        self.register_buffer("num_codes", torch.zeros((), dtype=torch.long))  # onehot: #tasks
         in_dim = cfg.latent_dim + obs_dim + action_dim
         self.decoder = GaussianMLP(in_dim, obs_dim, cfg.decoder_width, cfg.decoder_depth)
         self.reward_model = GaussianMLP(
@@ -274,15 +279,41 @@ class MetaModel(nn.Module):
         return self.reward_norm.inverse(mean)[..., 0]
 
     # ----- Eq. 2 ---------------------------------------------------------------------------
-    def loss(self, batch: Batch) -> Losses:
-        """Loss = L_pred + beta * L_meta (Eq. 2), plus the reward model's NLL (Alg. 1, l. 22)."""
+    def onehot_latent(self, index: torch.Tensor) -> torch.Tensor:
+        """The one-hot z of training-task indices, (…, Z)."""
+        return F.one_hot(index.long(), self.cfg.latent_dim).to(torch.float32)
+
+    def contrastive_loss(self, batch: Batch, eps: float = 1e-2) -> torch.Tensor:
+        """Eq. 3 over every pair of contexts in the batch (FOCAL-style distance metric loss):
+        squared distance for pairs of one task, inverse squared distance for pairs of two."""
+        if batch.task_index is None:
+            raise ValueError("the supervised encoder needs task labels in the batch")
+        z = self.encode(batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs).flatten(0, 1)
+        labels = batch.task_index.repeat_interleave(batch.ctx_obs.shape[1])  # (B·N,)
+        d2 = torch.cdist(z, z).pow(2)
+        same = (labels[:, None] == labels[None, :]).float()
+        off = 1.0 - torch.eye(len(z))
+        pair = same * d2 + (1 - same) / (d2 + eps)
+        return (pair * off).sum() / off.sum()
+
+    def loss(self, batch: Batch, freeze_encoder: bool = False) -> Losses:
+        """Loss = L_pred + beta * L_meta (Eq. 2), plus the reward model's NLL (Alg. 1, l. 22).
+
+        ``freeze_encoder`` stops gradients at z (the supervised encoder's second phase).
+        """
+        n = batch.ctx_obs.shape[1]
         if self.cfg.encoder == "oracle":
             if batch.task is None:
                 raise ValueError("the oracle needs the true task parameters in the batch")
-            n = batch.ctx_obs.shape[1]
             z = self.oracle_latent(batch.task)[:, None].expand(-1, n, -1)  # (B, N, P)
+        elif self.cfg.encoder == "onehot":
+            if batch.task_index is None:
+                raise ValueError("the one-hot baseline needs task labels in the batch")
+            z = self.onehot_latent(batch.task_index)[:, None].expand(-1, n, -1)  # (B, N, Z)
         else:
             z = self.encode(batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs)  # (B, N, Z)
+        if freeze_encoder:
+            z = z.detach()
         # every target transition of a trajectory is predicted once per context: (B, T, N, S)
         sa = torch.cat([self.obs_norm(batch.obs), self.action_features(batch.action)], dim=-1)
         mean, log_std = self.decoder.forward_split(z[:, None], sa[:, :, None])

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .data import DataError, Transitions
-from .model import Batch, MetaModel, MetaModelConfig
+from .model import Batch, Losses, MetaModel, MetaModelConfig
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,7 @@ class TrainConfig:
     transitions_per_trajectory: int = 8  # targets sharing one trajectory's N contexts
     checkpoint_every: int = 1000  # steps between checkpoints
     grad_clip: float = 10.0  # global grad-norm clip; not in the paper
+    supervised_pretrain_fraction: float = 0.5  # supervised encoder: share of steps on Eq. 3
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -48,6 +49,7 @@ class ContextSampler:
         context_length: int,
         device: str = "cpu",
         task_params: np.ndarray | None = None,
+        task_index: np.ndarray | None = None,
     ) -> None:
         if len(data) == 0:
             raise DataError("cannot train on an empty dataset")
@@ -61,6 +63,8 @@ class ContextSampler:
         }
         # (T, P) true task parameters of every row, used by the oracle only
         self.task = None if task_params is None else torch.as_tensor(task_params, device=device)
+        # (T,) training-task index of every row, used by the onehot and supervised baselines
+        self.task_index = None if task_index is None else torch.as_tensor(task_index, device=device)
 
     def context_rows(self, episodes: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
         """Row indices (len(episodes), n, L) of n contexts of L consecutive steps per episode.
@@ -87,6 +91,7 @@ class ContextSampler:
             next_obs=c["next_obs"][tgt],
             reward=c["reward"][tgt],
             task=None if self.task is None else self.task[tgt[:, 0]],
+            task_index=None if self.task_index is None else self.task_index[tgt[:, 0]],
         )
 
 
@@ -96,6 +101,7 @@ def build_model(
     cfg: MetaModelConfig,
     seed: int = 0,
     task_params: np.ndarray | None = None,
+    task_index: np.ndarray | None = None,
 ) -> MetaModel:
     """A fresh :class:`MetaModel` initialized from ``seed``, normalizers fitted on ``data``."""
     with torch.random.fork_rng():
@@ -106,6 +112,11 @@ def build_model(
         if task_params is None or task_params.shape[1] != cfg.latent_dim:
             raise ValueError("the oracle needs (T, latent_dim) true task parameters")
         model.task_norm.fit(task_params)
+    if cfg.encoder == "onehot":
+        codes = 0 if task_index is None else int(task_index.max()) + 1
+        if codes == 0 or codes > cfg.latent_dim:
+            raise ValueError(f"one-hot codes for {codes} tasks need latent_dim >= {codes}")
+        model.num_codes.fill_(codes)
     return model
 
 
@@ -122,11 +133,19 @@ class Trainer:
         cfg: TrainConfig,
         device: str = "cpu",
         task_params: np.ndarray | None = None,
+        task_index: np.ndarray | None = None,
     ):
         if cfg.batch_size % cfg.transitions_per_trajectory:
             raise ValueError("batch_size must be a multiple of transitions_per_trajectory")
         self.model, self.cfg, self.device = model.to(device), cfg, device
-        self.sampler = ContextSampler(data, model.cfg.context_length, device, task_params)
+        self.sampler = ContextSampler(
+            data, model.cfg.context_length, device, task_params, task_index
+        )
+        self.pretrain_steps = (
+            int(cfg.steps * cfg.supervised_pretrain_fraction)
+            if model.cfg.encoder == "supervised"
+            else 0
+        )
         # fused Adam: one kernel for all parameters (+13 % steps/s at the HalfCheetah config)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
         self.rng = np.random.default_rng(cfg.seed)
@@ -153,7 +172,12 @@ class Trainer:
         m = self.model.cfg
         t = self.cfg.transitions_per_trajectory
         batch = self.sampler.sample(self.cfg.batch_size // t, m.num_contexts, t, self.rng)
-        losses = self.model.loss(batch)
+        if self.step < self.pretrain_steps:  # supervised baseline, phase 1: Eq. 3 alone
+            c = self.model.contrastive_loss(batch)
+            zero = torch.zeros(())
+            losses = Losses(c, zero, zero, zero)
+        else:  # the supervised encoder stays frozen after its phase 1
+            losses = self.model.loss(batch, freeze_encoder=self.pretrain_steps > 0)
         if not torch.isfinite(losses.total):
             raise FloatingPointError(f"non-finite loss at step {self.step}: {losses}")
         self.optimizer.zero_grad(set_to_none=True)

@@ -131,3 +131,29 @@ def test_each_task_inference_switch_trains_and_the_oracle_beats_a_wrong_paramete
         right = float(((oracle.next_obs(true_z, obs, act) - nxt) ** 2).mean())
         wrong = float(((oracle.next_obs(wrong_z, obs, act) - nxt) ** 2).mean())
     assert right < 0.25 * wrong, (right, wrong)
+
+
+def test_onehot_adapts_to_the_closest_training_code_and_supervised_pretrains_on_eq3():
+    import dataclasses
+
+    from pldmm_offline.adaptation import adapt
+
+    thetas = [-1.0, 1.0]
+    data = toy_data(thetas, episodes=10)
+    _, lengths = data.episode_bounds()
+    index = np.repeat(np.repeat(np.arange(2), 10), lengths)
+    onehot = build_model(data, 2, dataclasses.replace(SMALL, encoder="onehot"), task_index=index)
+    Trainer(onehot, data, TrainConfig(steps=300, batch_size=128, lr=1e-3), task_index=index).run()
+    test = toy_data([1.0], episodes=2, seed=3)
+    pm = adapt(onehot, test, np.random.default_rng(0))
+    torch.testing.assert_close(pm.z[0], onehot.onehot_latent(torch.tensor(1)))
+    sup_cfg = dataclasses.replace(SMALL, encoder="supervised")
+    sup = build_model(data, 2, sup_cfg, task_index=index)
+    trainer = Trainer(sup, data, TrainConfig(steps=40, batch_size=64), task_index=index)
+    history = trainer.run(log_every=10)
+    assert trainer.pretrain_steps == 20
+    assert history[0]["pred"] == 0.0 and history[-1]["pred"] != 0.0  # Eq. 3 first, then Eq. 2
+    before = [p.clone() for p in sup.encoder.parameters()]
+    trainer.cfg = dataclasses.replace(trainer.cfg, steps=45)
+    trainer.run()
+    assert all(torch.equal(a, b) for a, b in zip(before, sup.encoder.parameters()))  # frozen

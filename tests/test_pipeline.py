@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from lake.errors import MissingArtifactError
 from lake.store import MANIFEST, Lake
 from pipelines.cache import plan
+from pipelines.errors import PipelineError
 from pipelines.progress import Bar, Reporter
 from pipelines.spec import spec_from_dict
 from pipelines.stages import load_model, load_personalized, load_split, make_context, run_stage
@@ -213,11 +214,15 @@ def test_replay_mode_keeps_each_tasks_own_training_experience(tmp_path, tiny_doc
         assert data.num_episodes == 2  # validated: every episode chains
 
 
-@pytest.mark.parametrize("encoder", ["mlp", "oracle"])
+@pytest.mark.parametrize("encoder", ["mlp", "oracle", "onehot", "supervised"])
 def test_task_inference_switches_run_from_a_pipeline(tmp_path, tiny_doc, encoder):
     from pipelines.runner import run_pipeline
 
     tiny_doc["model"]["encoder"] = encoder
+    if encoder == "onehot":
+        with pytest.raises(PipelineError, match="needs latent_dim >= 5"):
+            spec_from_dict(tiny_doc)
+        tiny_doc["model"]["latent_dim"] = 5
     spec = spec_from_dict(tiny_doc)
     if encoder == "oracle":
         assert spec.model.latent_dim == 1  # the one parameter, force
