@@ -59,6 +59,7 @@ def bench_train(
 def bench_mpc(
     setting: SettingOpt = "halfcheetah_mass",
     episodes: Annotated[int, typer.Option(help="Parallel episodes planned at once.")] = 1,
+    precision: Annotated[str, typer.Option(help="The planner's decoder: fp32 | bf16.")] = "fp32",
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """CEM planning cost per action at CaDM/PerSim settings (h 30, 200 candidates, 50 elites,
@@ -66,10 +67,17 @@ def bench_mpc(
     obs_dim, space = _bench_shapes(setting)
     if not isinstance(space, gym.spaces.Box):
         raise PipelineError("bench mpc measures CEM; pick a setting with continuous actions")
+    if precision not in ("fp32", "bf16"):
+        raise PipelineError(f"--precision {precision!r}: use fp32 or bf16")
     result = {
         "setting": setting,
         **mpc_benchmark(
-            obs_dim, space.shape[0], paper_model(setting), CEMConfig(), episodes=episodes
+            obs_dim,
+            space.shape[0],
+            paper_model(setting),
+            CEMConfig(),
+            episodes=episodes,
+            precision=precision,
         ),
     }
     print_json(result) if as_json else print_metrics(f"bench {result['setting']}", result)

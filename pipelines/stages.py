@@ -332,6 +332,7 @@ def make_planner(ctx: StageContext, pm: PersonalizedModel, params: dict, seed: i
     """Random shooting for discrete action spaces, CEM for boxes (§4.3)."""
     cfg, fam = ctx.spec.evaluate, ctx.family
     space = fam.env(fam.nominal).action_space
+    pm = pm.for_planning(cfg.planning_precision)
     generator = torch.Generator().manual_seed(seed)
     reward_fn = fam.reward_fn_for(params)
     if isinstance(space, gym.spaces.Discrete):

@@ -14,6 +14,7 @@ they roll out each member separately and average returns (§4.3's equation for r
 
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -55,6 +56,18 @@ class PersonalizedModel:
     @property
     def num_members(self) -> int:
         return int(self.z.shape[0])
+
+    def for_planning(self, precision: str) -> PersonalizedModel:
+        """This model for a planner: ``"fp32"`` is itself; ``"bf16"`` runs a copy of the decoder
+        in bfloat16 (states, rewards and normalizers stay fp32), which the CPU's matrix units
+        multiply several times faster; planners only rank candidates, so they tolerate it."""
+        if precision == "fp32":
+            return self
+        if precision != "bf16":
+            raise ValueError(f"unknown planning precision {precision!r} (fp32 or bf16)")
+        model = copy.deepcopy(self.model)
+        model.decoder.to(torch.bfloat16)
+        return PersonalizedModel(model, self.z, self.initial_states)
 
     @torch.no_grad()
     def members_step(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

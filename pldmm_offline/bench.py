@@ -87,10 +87,12 @@ def train_steps_per_second(
     return steps / (time.perf_counter() - t0), losses
 
 
-def matmul_flops_per_second(rows: int, width: int, repeats: int = 50) -> float:
-    """This machine's fp32 rate on a (rows, width) @ (width, width) matmul, in FLOP/s."""
-    a, b = torch.randn(rows, width), torch.randn(width, width)
-    out = torch.empty(rows, width)
+def matmul_flops_per_second(
+    rows: int, width: int, repeats: int = 50, dtype: torch.dtype = torch.float32
+) -> float:
+    """This machine's rate on a (rows, width) @ (width, width) matmul, in FLOP/s."""
+    a, b = torch.randn(rows, width, dtype=dtype), torch.randn(width, width, dtype=dtype)
+    out = torch.empty(rows, width, dtype=dtype)
     seconds = time_calls(lambda: torch.matmul(a, b, out=out), warmup=5, repeats=repeats)
     return 2.0 * rows * width * width / seconds
 
@@ -114,16 +116,17 @@ def mpc_benchmark(
     members: int = 5,
     episodes: int = 1,
     repeats: int = 3,
+    precision: str = "fp32",
 ) -> dict:
     """CEM planning time per action on an untrained model of the given shapes.
 
-    ``peak_fraction`` is the planner's decoder FLOP rate over the fp32 matmul rate measured on
-    the decoder's hidden-layer shape in the same run.
+    ``peak_fraction`` is the planner's decoder FLOP rate over this machine's matmul rate in the
+    same precision, measured on the decoder's hidden-layer shape in the same run.
     """
     model = MetaModel(obs_dim, action_dim, False, model_cfg).eval()
     pm = PersonalizedModel(
         model, torch.randn(members, model_cfg.latent_dim), torch.zeros(members, obs_dim)
-    )
+    ).for_planning(precision)
 
     def zero_reward(o, a, n):
         return n[:, 0]
@@ -144,8 +147,12 @@ def mpc_benchmark(
     seconds = time_calls(lambda: planner.act(obs), warmup=1, repeats=repeats)
     rows = episodes * cem.candidates * members * cem.horizon * cem.iterations
     rows_per_s = rows / seconds
-    peak = matmul_flops_per_second(episodes * cem.candidates * members, model_cfg.decoder_width)
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    peak = matmul_flops_per_second(
+        episodes * cem.candidates * members, model_cfg.decoder_width, dtype=dtype
+    )
     return {
+        "precision": precision,
         "ms_per_action": 1000.0 * seconds / episodes,
         "model_rows_per_s": rows_per_s,
         "peak_fraction": rows_per_s * decoder_flops_per_row(model) / peak,

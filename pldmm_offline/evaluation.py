@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -28,6 +29,7 @@ class EvaluateConfig:
     elites: int = 50  # CEM only (continuous actions)
     iterations: int = 5  # CEM only
     smoothing: float = 0.1  # CEM only
+    planning_precision: Literal["fp32", "bf16"] = "fp32"  # the planner's decoder copy
     max_episode_steps: int = 0  # 0: the family's horizon; quick pipelines may shorten it
     seed: int = 0
 

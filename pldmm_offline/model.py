@@ -263,9 +263,15 @@ class MetaModel(nn.Module):
         return self.encoder(self.context_points(ctx_obs, ctx_action, ctx_next_obs))
 
     def decode(self, z, obs, action) -> tuple[torch.Tensor, torch.Tensor]:
-        """D_d(z, s, a): normalized delta mean and log std, each (…, S)."""
+        """D_d(z, s, a): normalized delta mean and log std, each (…, S), in fp32.
+
+        The decoder runs in its own dtype (bf16 in a planning copy, see
+        :meth:`PersonalizedModel.for_planning`); inputs and outputs stay fp32.
+        """
         x = torch.cat([z, self.obs_norm(obs), self.action_features(action)], dim=-1)
-        return self.decoder(x)
+        dtype = self.decoder.net[0].weight.dtype
+        mean, log_std = self.decoder(x.to(dtype))
+        return mean.float(), log_std.float()
 
     def next_obs(self, z, obs, action) -> torch.Tensor:
         """Mean prediction of s' in raw units, (…, S)."""

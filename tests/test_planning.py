@@ -77,3 +77,18 @@ def test_random_shooting_avoids_termination():
     )
     first = planner.act(torch.tensor([[0.4, 0.0], [-2.0, 0.0]]))
     assert int(first[0]) == 0  # pushing right ends the episode at once
+
+
+def test_bf16_planning_copy_predicts_like_fp32_and_leaves_the_model_alone():
+    from pldmm_offline.model import MetaModel, MetaModelConfig
+
+    cfg = MetaModelConfig(latent_dim=4, decoder_width=64, encoder_width=16, encoder_ff_width=32)
+    model = MetaModel(3, 2, False, cfg).eval()
+    pm = PersonalizedModel(model, torch.randn(5, 4), torch.zeros(5, 3))
+    fast = pm.for_planning("bf16")
+    obs, act = torch.randn(7, 5, 3), torch.rand(7, 5, 2) * 2 - 1
+    exact, approx = pm.members_step(obs, act), fast.members_step(obs, act)
+    assert approx.dtype == torch.float32
+    torch.testing.assert_close(approx, exact, rtol=0.05, atol=0.05)
+    assert model.decoder.net[0].weight.dtype == torch.float32
+    assert pm.for_planning("fp32") is pm
