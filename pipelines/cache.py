@@ -24,7 +24,7 @@ KEY_LENGTH = 24  # hex digits kept in folder names (96 bits)
 STAGE_VERSIONS = {
     "behavior": 1,
     "collect": 1,
-    "train": 1,
+    "train": 2,  # 2: fused Adam and foreach clipping change the weights it writes
     "adapt": 1,
     "evaluate": 1,
     "ppo": 1,
