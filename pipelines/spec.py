@@ -173,7 +173,10 @@ def spec_from_dict(
         {s: _build(s, cls, doc[s], seed) for s, cls in OPTIONAL_SECTIONS.items() if s in doc}
     )
     configs["behavior"] = resolve_behavior(configs["behavior"], head["family"])
-    n_train = len(get_family(head["family"]).train_tasks)
+    family = get_family(head["family"])
+    # the latent explains what the family's parameters move (§5.1.2)
+    configs["model"] = dataclasses.replace(configs["model"], varies=family.varies)
+    n_train = len(family.train_tasks)
     if configs["model"].encoder == "onehot" and configs["model"].latent_dim < n_train:
         raise PipelineError(
             f'[model] encoder = "onehot" needs latent_dim >= {n_train} (one code per training '

@@ -334,7 +334,7 @@ def make_planner(ctx: StageContext, pm: PersonalizedModel, params: dict, seed: i
     space = fam.env(fam.nominal).action_space
     pm = pm.for_planning(cfg.planning_precision)
     generator = torch.Generator().manual_seed(seed)
-    reward_fn = fam.reward_fn_for(params)
+    reward_fn = None if pm.learns_reward else fam.reward_fn_for(params)  # None: the model's
     if isinstance(space, gym.spaces.Discrete):
         rs = RandomShootingConfig(cfg.candidates, cfg.horizon)
         return RandomShootingMPC(pm, reward_fn, fam.termination_fn, int(space.n), rs, generator)
@@ -418,10 +418,16 @@ def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
 
 
 # ----- combo ------------------------------------------------------------------------------
-def _real_batch(fam: TaskFamily, params: dict, data: Transitions, relabel: bool) -> ComboBatch:
+def task_reward(fam: TaskFamily, pm: PersonalizedModel, params: dict):
+    """The reward a policy optimizes for a test task: the model's inferred reward when the
+    reward is what varies (§5.1.2), else the task's known reward (the paper's setting, §5.1)."""
+    return pm.reward_fn() if pm.learns_reward else fam.reward_fn_for(params)
+
+
+def _real_batch(fam: TaskFamily, reward_fn, data: Transitions, relabel: bool) -> ComboBatch:
     obs, act, nxt = (torch.as_tensor(getattr(data, k)) for k in ("obs", "action", "next_obs"))
-    if relabel:  # another task's transitions: the test task's known reward and termination
-        reward = fam.reward_fn_for(params)(obs, act, nxt)
+    if relabel:  # another task's transitions: the test task's reward and termination
+        reward = reward_fn(obs, act, nxt)
         done = fam.termination_fn(obs, act, nxt).float()
     else:
         reward = torch.as_tensor(data.reward)
@@ -441,14 +447,15 @@ def stage_combo(ctx: StageContext, w: ArtifactWriter) -> None:
     results = []
     for i, (task, data) in enumerate(load_split(ctx, "test")):
         tid, params = task["task_id"], task["params"]
-        parts = [_real_batch(fam, params, data, relabel=False)]
-        parts += [_real_batch(fam, params, d, relabel=True) for _, d in train_parts]
+        reward_fn = task_reward(fam, models[tid], params)
+        parts = [_real_batch(fam, reward_fn, data, relabel=False)]
+        parts += [_real_batch(fam, reward_fn, d, relabel=True) for _, d in train_parts]
         real = ComboBatch(*(torch.cat([getattr(p, f) for p in parts]) for f in ComboBatch._fields))
         run_cfg = dataclasses.replace(cfg, seed=_seed(cfg.seed, i))
         combo = COMBO(
             models[tid],
             real,
-            fam.reward_fn_for(params),
+            reward_fn,
             fam.termination_fn,
             space.low,
             space.high,

@@ -79,6 +79,31 @@ class PersonalizedModel:
         return self.model.next_obs(z, obs, action)
 
     @torch.no_grad()
+    def members_reward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Predicted rewards of every member: obs (..., K, S), action (..., K[, A]) -> (..., K).
+
+        With a reward-varying model this is D_d(z_k, s, a), the task's inferred reward (§5.1.2).
+        """
+        z = self.z.expand(*obs.shape[:-1], self.z.shape[-1])
+        return self.model.reward(z, obs, action)
+
+    @property
+    def learns_reward(self) -> bool:
+        """True when the reward is what the latent explains (a reward-varying family)."""
+        return bool(getattr(self.model, "reward_varies", False))
+
+    def reward_fn(self):
+        """The member-mean predicted reward as a batched ``reward_fn(obs, action, next_obs)``."""
+
+        def reward(obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
+            k = self.num_members
+            obs_k = obs[:, None].expand(-1, k, -1)
+            action_k = action[:, None].expand(-1, k, *action.shape[1:])
+            return self.members_reward(obs_k, action_k).mean(dim=1)
+
+        return reward
+
+    @torch.no_grad()
     def step(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Mean over members: obs (B, S), action (B[, A]) -> next obs (B, S)."""
         k = self.num_members
@@ -105,7 +130,9 @@ def adapt(
     L = model.cfg.context_length
     first = rng.integers(0, np.maximum(lengths - L, 0) + 1)
     rows = starts[:, None] + np.minimum(first[:, None] + np.arange(L), lengths[:, None] - 1)
-    cols = {k: torch.as_tensor(getattr(test_data, k)) for k in ("obs", "action", "next_obs")}
+    cols = {
+        k: torch.as_tensor(getattr(test_data, k)) for k in ("obs", "action", "next_obs", "reward")
+    }
     if model.cfg.encoder == "oracle":  # the true parameters (P,), one copy per trajectory
         if task_params is None:
             raise ValueError("the oracle adapts from the true task parameters")
@@ -119,7 +146,8 @@ def adapt(
         )
         z = codes[int(errors.argmin())].expand(len(starts), -1)
     else:
-        z = model.encode(cols["obs"][rows], cols["action"][rows], cols["next_obs"][rows])  # (K, Z)
+        ctx = (cols[k][rows] for k in ("obs", "action", "next_obs", "reward"))
+        z = model.encode(*ctx)  # (K, Z)
     return PersonalizedModel(model, z, cols["obs"][starts].clone())
 
 

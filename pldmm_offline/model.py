@@ -44,6 +44,10 @@ class MetaModelConfig:
     # the floor that task inference can reach; latent_dim is then their number)
     encoder: Literal["transformer", "mlp", "onehot", "supervised", "oracle"] = "transformer"
     mlp_encoder_width: int = 200  # Table 3
+    # what the latent explains (§5.1.2): "transition" (z-conditioned s', shared reward model)
+    # or "reward" (context points carry r, the decoder predicts r from (z, s, a), a shared
+    # model predicts s'); pipelines set it from the family
+    varies: Literal["transition", "reward"] = "transition"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -186,6 +190,7 @@ class Batch(NamedTuple):
     ctx_obs: torch.Tensor  # (B, N, L, S)
     ctx_action: torch.Tensor  # (B, N, L) or (B, N, L, A)
     ctx_next_obs: torch.Tensor  # (B, N, L, S)
+    ctx_reward: torch.Tensor  # (B, N, L): read by the encoder only when the reward varies
     obs: torch.Tensor  # (B, T, S)
     action: torch.Tensor  # (B, T) or (B, T, A)
     next_obs: torch.Tensor  # (B, T, S)
@@ -195,14 +200,17 @@ class Batch(NamedTuple):
 
 
 class Losses(NamedTuple):
-    total: torch.Tensor  # L_pred + beta * L_meta + reward NLL (disjoint parameters)
-    pred: torch.Tensor  # L_pred: Gaussian NLL of s' (normalized delta)
+    total: torch.Tensor  # L_pred + beta * L_meta + shared NLL (disjoint parameters)
+    pred: torch.Tensor  # L_pred: Gaussian NLL of the decoder's target (s' delta, or r)
     meta: torch.Tensor  # L_meta: std of the N predicted means (Eq. 2)
-    reward: torch.Tensor  # Gaussian NLL of the reward model
+    shared: torch.Tensor  # Gaussian NLL of the task-independent model (r, or s')
 
 
 class MetaModel(nn.Module):
-    """Encoder, decoder and reward model with their input normalizers.
+    """Encoder, decoder and the shared (task-independent) model, with input normalizers.
+
+    ``cfg.varies == "transition"`` (§4.1): decoder (z, s, a) -> s', ``reward_model`` (s, a) -> r.
+    ``cfg.varies == "reward"`` (§5.1.2): decoder (z, s, a) -> r, ``dynamics_model`` (s, a) -> s'.
 
     Args:
         obs_dim: S.
@@ -218,7 +226,8 @@ class MetaModel(nn.Module):
         self.delta_norm = Normalizer(obs_dim)
         self.action_norm = Normalizer(action_dim)
         self.reward_norm = Normalizer(1)
-        point_dim = 2 * obs_dim + action_dim
+        self.reward_varies = cfg.varies == "reward"
+        point_dim = 2 * obs_dim + action_dim + int(self.reward_varies)
         if cfg.encoder == "mlp":
             self.encoder: nn.Module = MLPContextEncoder(point_dim, cfg)
         else:  # the oracle keeps an (unused) encoder so that checkpoints share one layout
@@ -226,10 +235,13 @@ class MetaModel(nn.Module):
         self.task_norm = Normalizer(cfg.latent_dim)  # oracle: the task parameters' statistics
         self.register_buffer("num_codes", torch.zeros((), dtype=torch.long))  # onehot: #tasks
         in_dim = cfg.latent_dim + obs_dim + action_dim
-        self.decoder = GaussianMLP(in_dim, obs_dim, cfg.decoder_width, cfg.decoder_depth)
-        self.reward_model = GaussianMLP(
-            obs_dim + action_dim, 1, cfg.decoder_width, cfg.decoder_depth
-        )
+        w, d = cfg.decoder_width, cfg.decoder_depth
+        if self.reward_varies:
+            self.decoder = GaussianMLP(in_dim, 1, w, d)
+            self.dynamics_model = GaussianMLP(obs_dim + action_dim, obs_dim, w, d)
+        else:
+            self.decoder = GaussianMLP(in_dim, obs_dim, w, d)
+            self.reward_model = GaussianMLP(obs_dim + action_dim, 1, w, d)
 
     # ----- normalization -------------------------------------------------------------------
     def fit_normalizers(self, obs, action, next_obs, reward) -> None:
@@ -246,24 +258,30 @@ class MetaModel(nn.Module):
             return F.one_hot(action.long(), self.action_dim).to(torch.float32)
         return self.action_norm(action)
 
-    def context_points(self, obs, action, next_obs) -> torch.Tensor:
-        """(…, S), (…[, A]), (…, S) -> context points (…, 2S + A)."""
-        return torch.cat(
-            [self.obs_norm(obs), self.action_features(action), self.delta_norm(next_obs - obs)],
-            dim=-1,
-        )
+    def context_points(self, obs, action, next_obs, reward=None) -> torch.Tensor:
+        """(…, S), (…[, A]), (…, S)[, (…,)] -> context points (…, 2S + A [+ 1]).
+
+        The reward joins the point when it varies with the task (§5.1.2).
+        """
+        parts = [self.obs_norm(obs), self.action_features(action), self.delta_norm(next_obs - obs)]
+        if self.reward_varies:
+            if reward is None:
+                raise ValueError("a reward-varying model needs the rewards of its contexts")
+            parts.append(self.reward_norm(reward[..., None]))
+        return torch.cat(parts, dim=-1)
 
     # ----- the three modules ---------------------------------------------------------------
     def oracle_latent(self, task: torch.Tensor) -> torch.Tensor:
         """The oracle's z: normalized true task parameters, (…, P)."""
         return self.task_norm(task)
 
-    def encode(self, ctx_obs, ctx_action, ctx_next_obs) -> torch.Tensor:
+    def encode(self, ctx_obs, ctx_action, ctx_next_obs, ctx_reward=None) -> torch.Tensor:
         """Contexts (…, L, ·) -> z (…, Z)."""
-        return self.encoder(self.context_points(ctx_obs, ctx_action, ctx_next_obs))
+        return self.encoder(self.context_points(ctx_obs, ctx_action, ctx_next_obs, ctx_reward))
 
     def decode(self, z, obs, action) -> tuple[torch.Tensor, torch.Tensor]:
-        """D_d(z, s, a): normalized delta mean and log std, each (…, S), in fp32.
+        """D_d(z, s, a): normalized mean and log std of its target (the state change (…, S), or
+        the reward (…, 1) when the reward varies), in fp32.
 
         The decoder runs in its own dtype (bf16 in a planning copy, see
         :meth:`PersonalizedModel.for_planning`); inputs and outputs stay fp32.
@@ -274,14 +292,22 @@ class MetaModel(nn.Module):
         return mean.float(), log_std.float()
 
     def next_obs(self, z, obs, action) -> torch.Tensor:
-        """Mean prediction of s' in raw units, (…, S)."""
-        mean, _ = self.decode(z, obs, action)
+        """Mean prediction of s' in raw units, (…, S) (z is unused when the reward varies)."""
+        if self.reward_varies:
+            x = torch.cat([self.obs_norm(obs), self.action_features(action)], dim=-1)
+            mean, _ = self.dynamics_model(x)
+        else:
+            mean, _ = self.decode(z, obs, action)
         return obs + self.delta_norm.inverse(mean)
 
-    def predict_reward(self, obs, action) -> torch.Tensor:
-        """Mean of the reward model f_mu(s, a) in raw units, (…,)."""
-        x = torch.cat([self.obs_norm(obs), self.action_features(action)], dim=-1)
-        mean, _ = self.reward_model(x)
+    def reward(self, z, obs, action) -> torch.Tensor:
+        """Mean predicted reward in raw units, (…,): D_d(z, s, a) when the reward varies, else
+        the shared reward model f_mu(s, a) (§4.1, last paragraph)."""
+        if self.reward_varies:
+            mean, _ = self.decode(z, obs, action)
+        else:
+            x = torch.cat([self.obs_norm(obs), self.action_features(action)], dim=-1)
+            mean, _ = self.reward_model(x)
         return self.reward_norm.inverse(mean)[..., 0]
 
     # ----- Eq. 2 ---------------------------------------------------------------------------
@@ -294,7 +320,8 @@ class MetaModel(nn.Module):
         squared distance for pairs of one task, inverse squared distance for pairs of two."""
         if batch.task_index is None:
             raise ValueError("the supervised encoder needs task labels in the batch")
-        z = self.encode(batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs).flatten(0, 1)
+        ctx = (batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs, batch.ctx_reward)
+        z = self.encode(*ctx).flatten(0, 1)
         labels = batch.task_index.repeat_interleave(batch.ctx_obs.shape[1])  # (B·N,)
         d2 = torch.cdist(z, z).pow(2)
         same = (labels[:, None] == labels[None, :]).float()
@@ -317,18 +344,22 @@ class MetaModel(nn.Module):
                 raise ValueError("the one-hot baseline needs task labels in the batch")
             z = self.onehot_latent(batch.task_index)[:, None].expand(-1, n, -1)  # (B, N, Z)
         else:
-            z = self.encode(batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs)  # (B, N, Z)
+            ctx = (batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs, batch.ctx_reward)
+            z = self.encode(*ctx)  # (B, N, Z)
         if freeze_encoder:
             z = z.detach()
-        # every target transition of a trajectory is predicted once per context: (B, T, N, S)
+        # every target transition of a trajectory is predicted once per context: (B, T, N, ·)
         sa = torch.cat([self.obs_norm(batch.obs), self.action_features(batch.action)], dim=-1)
         mean, log_std = self.decoder.forward_split(z[:, None], sa[:, :, None])
-        target = self.delta_norm(batch.next_obs - batch.obs)[:, :, None]  # (B, T, 1, S)
-        l_pred = gaussian_nll(mean, log_std, target) + self.decoder.bound_penalty()
+        delta = self.delta_norm(batch.next_obs - batch.obs)  # (B, T, S)
+        reward = self.reward_norm(batch.reward[..., None])  # (B, T, 1)
+        # the decoder's target: s' (§4.1), or r when the reward varies (§5.1.2)
+        target, shared_target = (reward, delta) if self.reward_varies else (delta, reward)
+        l_pred = gaussian_nll(mean, log_std, target[:, :, None]) + self.decoder.bound_penalty()
         l_meta = ensemble_std(mean, dim=2).mean()  # std over the N contexts
-        # reward model on (s, a), a separate network (§4.1, last paragraph)
-        r_mean, r_log_std = self.reward_model(sa)
-        r_target = self.reward_norm(batch.reward[..., None])
-        l_reward = gaussian_nll(r_mean, r_log_std, r_target) + self.reward_model.bound_penalty()
-        total = l_pred + self.cfg.beta * l_meta + l_reward
-        return Losses(total, l_pred, l_meta, l_reward)
+        # the task-independent model on (s, a), a separate network (§4.1, last paragraph)
+        shared = self.dynamics_model if self.reward_varies else self.reward_model
+        s_mean, s_log_std = shared(sa)
+        l_shared = gaussian_nll(s_mean, s_log_std, shared_target) + shared.bound_penalty()
+        total = l_pred + self.cfg.beta * l_meta + l_shared
+        return Losses(total, l_pred, l_meta, l_shared)

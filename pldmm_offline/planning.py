@@ -24,7 +24,7 @@ from .families.base import RewardFn, TerminationFn
 @torch.no_grad()
 def rollout_returns(
     pm: PersonalizedModel,
-    reward_fn: RewardFn,
+    reward_fn: RewardFn | None,
     termination_fn: TerminationFn,
     obs: torch.Tensor,
     actions: torch.Tensor,
@@ -32,6 +32,7 @@ def rollout_returns(
     """Member-averaged returns of candidate sequences.
 
     obs (E, S); actions (E, C, h) int64 or (E, C, h, A) float -> returns (E, C).
+    ``reward_fn=None`` scores with each member's predicted reward (a reward-varying model).
     """
     e, c, h = actions.shape[:3]
     k = pm.num_members
@@ -44,7 +45,11 @@ def rollout_returns(
         a = a.expand(rows, k, *actions.shape[3:])  # (E·C, K[, A])
         nxt = pm.members_step(state, a)  # (E·C, K, S)
         flat = (state.flatten(0, 1), a.flatten(0, 1), nxt.flatten(0, 1))
-        total += reward_fn(*flat).reshape(rows, k) * alive
+        if reward_fn is None:  # the model's own reward, member by member (§5.1.2)
+            r = pm.members_reward(state, a)
+        else:
+            r = reward_fn(*flat).reshape(rows, k)
+        total += r * alive
         alive &= ~termination_fn(*flat).reshape(rows, k)
         state = nxt
     return total.mean(dim=1).reshape(e, c)
@@ -67,7 +72,7 @@ class RandomShootingMPC:
     def __init__(
         self,
         personalized: PersonalizedModel,
-        reward_fn: RewardFn,
+        reward_fn: RewardFn | None,
         termination_fn: TerminationFn,
         num_actions: int,
         cfg: RandomShootingConfig,
@@ -111,7 +116,7 @@ class CEMPlanner:
     def __init__(
         self,
         personalized: PersonalizedModel,
-        reward_fn: RewardFn,
+        reward_fn: RewardFn | None,
         termination_fn: TerminationFn,
         low: torch.Tensor,
         high: torch.Tensor,

@@ -73,11 +73,13 @@ def train_ppo_in_model(
     cfg: PPOConfig,
     progress=None,
 ) -> tuple[PPO, list[dict]]:
-    """PPO trained in the personalized model of ``task`` with the task's known reward."""
+    """PPO trained in the personalized model of ``task``: with the task's known reward, or with
+    the model's inferred reward when the reward is what varies (§5.1.2)."""
     real = family.env(task)
+    reward_fn = personalized.reward_fn() if personalized.learns_reward else None
     env = PersonalizedVecEnv(
         personalized,
-        family.reward_fn_for(task),
+        reward_fn or family.reward_fn_for(task),
         family.termination_fn,
         real.observation_space,
         real.action_space,

@@ -86,6 +86,7 @@ class ContextSampler:
             ctx_obs=c["obs"][ctx],
             ctx_action=c["action"][ctx],
             ctx_next_obs=c["next_obs"][ctx],
+            ctx_reward=c["reward"][ctx],
             obs=c["obs"][tgt],
             action=c["action"][tgt],
             next_obs=c["next_obs"][tgt],

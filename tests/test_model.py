@@ -36,8 +36,10 @@ def batch(model_dims=(2, 2), b=3, n=4, L=5, t=6, identical=False):
     ctx = [torch.randn(*ctx_shape, d, generator=g) for d in (s, a, s)]
     if identical:
         ctx = [c.expand(b, n, L, c.shape[-1]) for c in ctx]
+    ctx_reward = torch.randn(b, 1 if identical else n, L, generator=g).expand(b, n, L)
     return Batch(
         *ctx,
+        ctx_reward,
         torch.randn(b, t, s, generator=g),
         torch.randn(b, t, a, generator=g),
         torch.randn(b, t, s, generator=g),
@@ -157,3 +159,41 @@ def test_onehot_adapts_to_the_closest_training_code_and_supervised_pretrains_on_
     trainer.cfg = dataclasses.replace(trainer.cfg, steps=45)
     trainer.run()
     assert all(torch.equal(a, b) for a, b in zip(before, sup.encoder.parameters()))  # frozen
+
+
+def test_reward_varying_model_infers_the_task_reward_from_contexts():
+    """§5.1.2: contexts carry r; the decoder predicts r from (z, s, a); s' is shared."""
+    import dataclasses
+
+    rng = np.random.default_rng(0)
+    b, ep, goals = EpisodeBuilder(), 0, [-1.0, 1.0]  # r = g s': one point identifies g
+    for g in goals:
+        for _ in range(20):
+            s = rng.uniform(-1, 1, size=1).astype(np.float32)
+            for t in range(15):
+                a = rng.uniform(-1, 1, size=1).astype(np.float32)
+                nxt = np.clip(s + 0.5 * a, -1, 1).astype(np.float32)  # episodes roam [-1, 1]
+                b.add([ep], [t], [s], [a], [nxt], [g * float(nxt[0])], [False], [t == 14])
+                s = nxt
+            ep += 1
+    data = b.build(discrete=False).validate()
+    cfg = dataclasses.replace(SMALL, varies="reward")
+    model = build_model(data, 1, cfg)
+    assert model.decoder.net[-1].out_features == 2  # mean and log std of r
+    Trainer(model, data, TrainConfig(steps=1000, batch_size=128, lr=1e-3)).run()
+    starts, lengths = data.episode_bounds()
+    cols = {k: torch.as_tensor(getattr(data, k)) for k in ("obs", "action", "next_obs", "reward")}
+    with torch.no_grad():
+
+        def error(target_ep, context_ep):
+            rows = starts[context_ep] + np.arange(5)
+            z = model.encode(*(cols[k][rows] for k in ("obs", "action", "next_obs", "reward")))
+            r = np.arange(starts[target_ep], starts[target_ep] + lengths[target_ep])
+            pred = model.reward(z.expand(len(r), -1), cols["obs"][r], cols["action"][r])
+            return float(((pred - cols["reward"][r]) ** 2).mean())
+
+        right = np.mean([error(0, 1), error(25, 26)])
+        wrong = np.mean([error(0, 25), error(25, 0)])
+        shared = model.next_obs(None, cols["obs"][:50], cols["action"][:50])
+    assert right < 0.25 * wrong, (right, wrong)
+    assert float((shared - cols["next_obs"][:50]).abs().mean()) < 0.05  # the shared s' model
