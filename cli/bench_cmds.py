@@ -13,6 +13,7 @@ from pipelines.errors import PipelineError
 from pldmm_offline.bench import (
     behavior_benchmark,
     collection_benchmark,
+    combo_benchmark,
     mpc_benchmark,
     paper_model,
     train_benchmark,
@@ -107,6 +108,28 @@ def bench_behavior(
     """Wall time and return reached by one behavior-policy budget on the nominal task."""
     result = {"setting": setting, **behavior_benchmark(get_family(setting), algo, timesteps)}
     print_json(result) if as_json else print_metrics(f"bench {result['setting']}", result)
+
+
+@bench_app.command("combo")
+@guarded
+def bench_combo(
+    setting: SettingOpt = "halfcheetah_mass",
+    updates: Annotated[int, typer.Option(help="Timed gradient updates.")] = 200,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """COMBO gradient updates per second at its defaults, and the top ops of a profile."""
+    obs_dim, space = _bench_shapes(setting)
+    if not isinstance(space, gym.spaces.Box):
+        raise PipelineError("COMBO needs continuous actions; pick a MuJoCo setting")
+    result = {
+        "setting": setting,
+        **combo_benchmark(obs_dim, space.shape[0], paper_model(setting), updates),
+    }
+    if as_json:
+        print_json(result)
+    else:
+        top = result.pop("self_time_share_of_top_ops")
+        print_metrics(f"bench combo {setting}", {**result, **top})
 
 
 @bench_app.command("lake")

@@ -251,3 +251,57 @@ def behavior_benchmark(
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
     }
+
+
+def combo_benchmark(
+    obs_dim: int, action_dim: int, model_cfg: MetaModelConfig, updates: int = 200, seed: int = 0
+) -> dict:
+    """COMBO gradient updates per second (batch 256, 3x256 critics and actor, the defaults)
+    over an untrained personalized model of the given shapes, and where the time goes."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from .combo import COMBO, Batch, COMBOConfig
+
+    g = torch.Generator().manual_seed(seed)
+    model = MetaModel(obs_dim, action_dim, False, model_cfg).eval()
+    pm = PersonalizedModel(
+        model, torch.randn(5, model_cfg.latent_dim, generator=g), torch.zeros(5, obs_dim)
+    )
+    n = 5000
+    obs = torch.randn(n, obs_dim, generator=g)
+    real = Batch(
+        obs,
+        torch.rand(n, action_dim, generator=g) * 2 - 1,
+        torch.randn(n, generator=g),
+        obs + 0.01 * torch.randn(n, obs_dim, generator=g),
+        torch.zeros(n),
+    )
+
+    def zero(o, a, nx):
+        return torch.zeros(nx.shape[0])
+
+    def never(o, a, nx):
+        return torch.zeros(nx.shape[0], dtype=torch.bool)
+
+    cfg = COMBOConfig(seed=seed, rollout_every=10**9)  # time the gradient updates alone
+    combo = COMBO(pm, real, zero, never, -np.ones(action_dim), np.ones(action_dim), cfg)
+    combo.rollout()  # fill the model buffer once, outside the timing
+    for _ in range(10):
+        combo.update()
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        combo.update()
+    rate = updates / (time.perf_counter() - t0)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(20):
+            combo.update()
+    ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in ops) or 1.0
+    top = {e.key: round(e.self_cpu_time_total / total, 3) for e in ops[:6]}
+    return {
+        "updates_per_s": rate,
+        "batch_size": cfg.batch_size,
+        "hidden": cfg.hidden,
+        "layers": cfg.layers,
+        "self_time_share_of_top_ops": top,
+    }
