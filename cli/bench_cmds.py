@@ -24,13 +24,16 @@ from pldmm_offline.planning import CEMConfig
 from .common import bench_app, guarded, print_json, print_metrics
 
 
-def _bench_shapes(setting: str):
+def _continuous_shapes(setting: str, what: str) -> tuple[int, int]:
+    """(obs_dim, action_dim) of a setting with a box action space; bad input otherwise."""
     family = get_family(setting)
     env = family.env(family.nominal)
     obs_dim = int(np.prod(env.observation_space.shape))
     space = env.action_space
     env.close()
-    return obs_dim, space
+    if not isinstance(space, gym.spaces.Box):
+        raise PipelineError(f"{what} needs continuous actions; {setting} has {space}")
+    return obs_dim, int(space.shape[0])
 
 
 SettingOpt = Annotated[str, typer.Option("--setting", help="A family name, e.g. halfcheetah_mass.")]
@@ -45,12 +48,10 @@ def bench_train(
 ) -> None:
     """Meta-model training steps/s at the paper's configuration for SETTING (Table 7/8), and
     the naive reference (contexts encoded per target transition) in the same run."""
-    obs_dim, space = _bench_shapes(setting)
-    if not isinstance(space, gym.spaces.Box):
-        raise PipelineError("bench train uses continuous actions; pick a MuJoCo setting")
+    obs_dim, action_dim = _continuous_shapes(setting, "bench train")
     result = {
         "setting": setting,
-        **train_benchmark(obs_dim, space.shape[0], paper_model(setting), steps=steps),
+        **train_benchmark(obs_dim, action_dim, paper_model(setting), steps=steps),
     }
     print_json(result) if as_json else print_metrics(f"bench {result['setting']}", result)
 
@@ -65,16 +66,14 @@ def bench_mpc(
 ) -> None:
     """CEM planning cost per action at CaDM/PerSim settings (h 30, 200 candidates, 50 elites,
     5 iterations) over K = 5 members, against this machine's fp32 matmul rate."""
-    obs_dim, space = _bench_shapes(setting)
-    if not isinstance(space, gym.spaces.Box):
-        raise PipelineError("bench mpc measures CEM; pick a setting with continuous actions")
+    obs_dim, action_dim = _continuous_shapes(setting, "bench mpc (CEM)")
     if precision not in ("fp32", "bf16"):
         raise PipelineError(f"--precision {precision!r}: use fp32 or bf16")
     result = {
         "setting": setting,
         **mpc_benchmark(
             obs_dim,
-            space.shape[0],
+            action_dim,
             paper_model(setting),
             CEMConfig(),
             episodes=episodes,
@@ -118,12 +117,10 @@ def bench_combo(
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """COMBO gradient updates per second at its defaults, and the top ops of a profile."""
-    obs_dim, space = _bench_shapes(setting)
-    if not isinstance(space, gym.spaces.Box):
-        raise PipelineError("COMBO needs continuous actions; pick a MuJoCo setting")
+    obs_dim, action_dim = _continuous_shapes(setting, "bench combo")
     result = {
         "setting": setting,
-        **combo_benchmark(obs_dim, space.shape[0], paper_model(setting), updates),
+        **combo_benchmark(obs_dim, action_dim, paper_model(setting), updates),
     }
     if as_json:
         print_json(result)
