@@ -10,6 +10,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -204,20 +205,36 @@ def collection_benchmark(family, trajectories: int = 16, algo: str | None = None
     data = collect_task(family, family.nominal, policy, trajectories, 0.2, seed=0)
     collect_s = time.perf_counter() - t0
     steps = len(data)
+    raw_s = _random_stepping_seconds(env, steps)
+    out = {
+        "env_steps": steps,
+        "collect_steps_per_s": steps / collect_s,
+        "raw_random_steps_per_s": steps / raw_s,  # the family's own env
+        "fraction_of_raw": raw_s / collect_s,
+        "algo": algo,
+    }
+    if family.counterpart is not None:  # the plain gymnasium env the family modifies
+        plain = gym.make(family.counterpart)
+        plain_s = _random_stepping_seconds(plain, steps)
+        plain.close()
+        out |= {
+            "counterpart": family.counterpart,
+            "counterpart_random_steps_per_s": steps / plain_s,
+            "fraction_of_counterpart": plain_s / collect_s,
+        }
+    return out
+
+
+def _random_stepping_seconds(env, steps: int) -> float:
+    """Seconds for ``steps`` env steps with random actions (resets included)."""
     env.reset(seed=0)
+    env.action_space.seed(0)
     t0 = time.perf_counter()
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(env.action_space.sample())
         if terminated or truncated:
             env.reset()
-    raw_s = time.perf_counter() - t0
-    return {
-        "env_steps": steps,
-        "collect_steps_per_s": steps / collect_s,
-        "raw_random_steps_per_s": steps / raw_s,
-        "fraction_of_raw": raw_s / collect_s,
-        "algo": algo,
-    }
+    return time.perf_counter() - t0
 
 
 def behavior_benchmark(

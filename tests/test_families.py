@@ -474,3 +474,15 @@ def test_extra_names_the_scaled_fields():
     for name, fields in expected.items():
         assert get_family(name).extra["scaled_fields"] == fields
     assert param_envs.PARAMS == ("body_mass", "body_inertia", "dof_damping", "geom_friction")
+
+
+def test_counterparts_are_the_gymnasium_envs_the_parity_tests_compare_with():
+    """``counterpart`` (the raw-speed baseline of ``bench collect``) names the env each family
+    modifies: the one its nominal task is checked against step by step above."""
+    for name, (gym_id, *_rest) in PARITY.items():
+        assert get_family(name).counterpart == gym_id
+    for fam in list_families():
+        if fam.counterpart is not None:
+            ref = gym.make(fam.counterpart)
+            assert ref.action_space.shape == fam.env(fam.nominal).action_space.shape
+            ref.close()

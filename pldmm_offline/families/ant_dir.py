@@ -115,6 +115,7 @@ ANT_DIR = register_family(
         nominal=NOMINAL,
         varies="reward",
         gym_id="pldmm/AntDir-v0",
+        counterpart="Ant-v5",
         description="Ant-Dir, running direction varies the reward (paper B.2.1)",
         task_reward_fn=ant_dir_reward_for,
         extra={

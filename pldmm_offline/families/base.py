@@ -56,6 +56,8 @@ class TaskFamily:
         nominal: parameter values of the unmodified task that the behavior policy is trained on.
         varies: ``"transition"`` or ``"reward"``: what the parameters change.
         gym_id: the id under which :func:`register_family` registers ``make_env`` with gymnasium.
+        counterpart: the unmodified gymnasium env the family derives from, if any
+            (``"HalfCheetah-v5"``): the raw-speed baseline of ``pldmm bench collect``.
         description: one line for ``pldmm families``.
         task_reward_fn: for reward-varying families, builds the batched reward of one task
             (``reward_fn`` is then the reward shared by all tasks, if any, used for checks).
@@ -74,6 +76,7 @@ class TaskFamily:
     nominal: Params
     varies: Literal["transition", "reward"] = "transition"
     gym_id: str | None = None
+    counterpart: str | None = None
     description: str = ""
     task_reward_fn: Callable[[Params], RewardFn] | None = None
     extra: Mapping[str, object] = field(default_factory=dict)

@@ -71,6 +71,7 @@ CARTPOLE_FORCE = register_family(
         nominal={"force": 10.0},
         varies="transition",
         gym_id="pldmm/CartPoleForce-v0",
+        counterpart="CartPole-v1",
         description="CartPole, push force varies (paper B.1.2, Table 5)",
     )
 )
@@ -97,6 +98,7 @@ CARTPOLE_LENGTH = register_family(
         nominal={"length": 0.5},
         varies="transition",
         gym_id="pldmm/CartPoleLength-v0",
+        counterpart="CartPole-v1",
         description="CartPole, (half) pole length varies (paper B.1.2, Table 5)",
         extra={"scaled": "CartPoleEnv.length (half the pole length) and polemass_length"},
     )

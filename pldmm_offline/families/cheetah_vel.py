@@ -93,6 +93,7 @@ CHEETAH_VEL = register_family(
         nominal=NOMINAL,
         varies="reward",
         gym_id="pldmm/CheetahVel-v0",
+        counterpart="HalfCheetah-v5",
         description="Half-Cheetah-Vel, target velocity varies the reward (paper B.2.1)",
         task_reward_fn=cheetah_vel_reward_for,
         extra={

@@ -99,6 +99,7 @@ HALFCHEETAH_MASS = register_family(
         nominal={"mass": 1.0},
         varies="transition",
         gym_id="pldmm/HalfCheetahMass-v0",
+        counterpart="HalfCheetah-v5",
         description="HalfCheetah, every link's mass scaled (paper B.1.3, Table 5)",
         extra={
             "base_env": "HalfCheetah-v5",
@@ -124,6 +125,7 @@ HALFCHEETAH_DAMPING = register_family(
         nominal={"damping": 1.0},
         varies="transition",
         gym_id="pldmm/HalfCheetahDamping-v0",
+        counterpart="HalfCheetah-v5",
         description="HalfCheetah, every joint's damping scaled (paper B.1.3, Table 5)",
         extra={
             "base_env": "HalfCheetah-v5",

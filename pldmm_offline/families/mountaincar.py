@@ -77,6 +77,7 @@ MOUNTAINCAR_GRAVITY = register_family(
         nominal={"gravity": 0.0025},
         varies="transition",
         gym_id="pldmm/MountainCarGravity-v0",
+        counterpart="MountainCar-v0",
         description="MountainCar, gravity varies (paper B.1.1, Table 5)",
         extra={
             "base_env": "MountainCar-v0",

@@ -176,6 +176,7 @@ WALKER_PARAM = register_family(
         nominal=NOMINAL,
         varies="transition",
         gym_id="pldmm/WalkerParam-v0",
+        counterpart="Walker2d-v5",
         description="Walker-Param, mass/inertia/damping/friction randomized (paper B.2.1)",
         extra={
             "base_env": "Walker2d-v5(healthy_z_range=(0.5, inf), healthy_angle_range=(-inf, inf))",
@@ -203,6 +204,7 @@ HOPPER_PARAM = register_family(
         nominal=NOMINAL,
         varies="transition",
         gym_id="pldmm/HopperParam-v0",
+        counterpart="Hopper-v5",
         description="Hopper-Param, mass/inertia/damping/friction randomized (paper B.2.1)",
         extra={
             "base_env": "Hopper-v5",

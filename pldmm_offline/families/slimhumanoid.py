@@ -116,6 +116,7 @@ SLIMHUMANOID_MASS = register_family(
         nominal={"mass": 1.0},
         varies="transition",
         gym_id="pldmm/SlimHumanoidMass-v0",
+        counterpart="Humanoid-v5",
         description="SlimHumanoid, every link's mass scaled (paper B.1.4, Table 5)",
         extra={
             "base_env": "Humanoid-v5",
@@ -141,6 +142,7 @@ SLIMHUMANOID_DAMPING = register_family(
         nominal={"damping": 1.0},
         varies="transition",
         gym_id="pldmm/SlimHumanoidDamping-v0",
+        counterpart="Humanoid-v5",
         description="SlimHumanoid, every joint's damping scaled (paper B.1.4, Table 5)",
         extra={
             "base_env": "Humanoid-v5",
