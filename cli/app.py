@@ -41,7 +41,10 @@ def _fmt(s: dict) -> str:
 def print_results(results: list[dict]) -> None:
     table = Table(title="PLDMM on the test dynamics")
     extra = [f for f in ("ppo_return", "combo_return") if any(f in r for r in results)]
+    oracle = any("oracle" in r for r in results)
     cols = ["param", "range", "prediction error", "per-step error", "MPC return"]
+    if oracle:
+        cols += ["oracle error", "oracle MPC"]
     for col in cols + [f.split("_")[0].upper() + " return" for f in extra]:
         table.add_column(col, justify="right")
     for r in results:
@@ -50,8 +53,14 @@ def print_results(results: list[dict]) -> None:
             "inside" if r["in_range"] else "outside",
             _fmt(r["prediction_error"]),
             _fmt(r["prediction_error_per_step"]),
-            _fmt(r["mpc_return"]),
+            _fmt(r["mpc_return"]) if "mpc_return" in r else "-",
         ]
+        if oracle:
+            o = r.get("oracle", {})
+            row += [
+                _fmt(o["prediction_error"]),
+                _fmt(o["mpc_return"]) if "mpc_return" in o else "-",
+            ]
         table.add_row(*row, *[_fmt(r[f]) for f in extra])
     out.print(table)
 
@@ -117,6 +126,7 @@ for _stage, _doc in {
     "behavior": "Train the behavior policy on the nominal task (SB3) and record its return.",
     "collect": "Collect ε-mixed trajectories in every train and test task (Parquet, per task).",
     "train": "Train the meta-model (encoder, decoder, reward model); resumes from checkpoints.",
+    "oracle": "Train the oracle baseline: the same decoder fed the true task parameters as z.",
     "adapt": "Infer K fixed latents per test task from its K test trajectories.",
     "evaluate": "Prediction error (§5.3) and MPC return (§5.4) on every test task.",
     "ppo": "Train PPO inside each test task's personalized model; evaluate it in the true env.",

@@ -24,8 +24,9 @@ KEY_LENGTH = 24  # hex digits kept in folder names (96 bits)
 STAGE_VERSIONS = {
     "behavior": 1,
     "collect": 1,
-    "train": 2,  # 2: fused Adam and foreach clipping change the weights it writes
-    "adapt": 1,
+    "train": 3,  # 2: fused Adam and foreach clipping; 3: oracle/onehot decode once (N = 1)
+    "oracle": 1,
+    "adapt": 2,  # 2: the oracle and onehot latents are one member
     "evaluate": 1,
     "ppo": 1,
     "combo": 1,
@@ -35,6 +36,7 @@ KINDS = {
     "behavior": "policies",
     "collect": "datasets",
     "train": "models",
+    "oracle": "models",
     "adapt": "adapted",
     "evaluate": "evals",
     "ppo": "policies",
@@ -44,6 +46,7 @@ _LIBS = {
     "behavior": ("torch", "stable-baselines3", "gymnasium"),
     "collect": ("torch", "stable-baselines3", "gymnasium", "numpy"),
     "train": ("torch", "numpy"),
+    "oracle": ("torch", "numpy"),
     "adapt": ("torch",),
     "evaluate": ("torch", "gymnasium", "numpy"),
     "ppo": ("torch", "stable-baselines3", "gymnasium", "numpy"),
@@ -81,7 +84,7 @@ def stage_key(stage: str, config: dict, upstream: dict[str, str]) -> StageKey:
 
 def plan(spec: PipelineSpec) -> dict[str, StageKey]:
     """The key of every stage of ``spec``, upstream first (no ``behavior`` when the pipeline
-    trains on an imported dataset)."""
+    trains on an imported dataset, or on random data)."""
     fam = {"family": spec.family}
     keys: dict[str, StageKey] = {}
     if spec.dataset is not None:  # an imported dataset stands in for behavior + collect
@@ -89,6 +92,8 @@ def plan(spec: PipelineSpec) -> dict[str, StageKey]:
     elif spec.collect.mode == "replay":  # a policy per task, trained inside collect (B.2.2)
         config = {**fam, **spec.collect.to_dict(), "behavior": spec.behavior.to_dict()}
         keys["collect"] = stage_key("collect", config, {})
+    elif spec.collect.quality == "random":  # ε = 1: no action comes from a behavior policy
+        keys["collect"] = stage_key("collect", {**fam, **spec.collect.to_dict()}, {})
     else:
         keys["behavior"] = stage_key("behavior", {**fam, **spec.behavior.to_dict()}, {})
         keys["collect"] = stage_key(
@@ -99,14 +104,24 @@ def plan(spec: PipelineSpec) -> dict[str, StageKey]:
         {"model": spec.model.to_dict(), "train": spec.train.to_dict()},
         {"collect": keys["collect"].key},
     )
+    if spec.oracle is not None:  # the same decoder fed the true parameters (the floor)
+        model, train = spec.oracle_configs()
+        keys["oracle"] = stage_key(
+            "oracle",
+            {"model": model.to_dict(), "train": train.to_dict()},
+            {"collect": keys["collect"].key},
+        )
     keys["adapt"] = stage_key(
         "adapt",
         spec.adapt.to_dict(),
         {"train": keys["train"].key, "collect": keys["collect"].key},
     )
-    keys["evaluate"] = stage_key(
-        "evaluate", {**fam, **spec.evaluate.to_dict()}, {"adapt": keys["adapt"].key}
-    )
+    upstream = {"adapt": keys["adapt"].key}
+    config = {**fam, **spec.evaluate.to_dict()}
+    if spec.oracle is not None:  # evaluate reports the oracle next to PLDMM
+        upstream["oracle"] = keys["oracle"].key
+        config["oracle"] = spec.oracle.to_dict()
+    keys["evaluate"] = stage_key("evaluate", config, upstream)
     # ppo and combo evaluate in the true env with [evaluate]'s episode horizon
     if spec.ppo is not None:
         config = {**fam, **spec.ppo.to_dict(), "evaluate": spec.evaluate.to_dict()}

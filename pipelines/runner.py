@@ -32,8 +32,11 @@ class RunResult:
                     "in_range": r["in_range"],
                     "prediction_error": r["prediction_error"],
                     "prediction_error_per_step": r["prediction_error_per_step"],
-                    "mpc_return": r["mpc_return"],
-                    **{f: r[f] for f in ("ppo_return", "combo_return") if f in r},
+                    **{
+                        f: r[f]
+                        for f in ("mpc_return", "oracle", "ppo_return", "combo_return")
+                        if f in r
+                    },
                 }
                 for r in self.results
             ],

@@ -43,7 +43,27 @@ SECTIONS: dict[str, type] = {
     "adapt": AdaptConfig,
     "evaluate": EvaluateConfig,
 }
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    """The oracle baseline (the floor of task inference): the pipeline's decoder, trained with
+    the true task parameters as z (normalized) in place of the encoder's latent, under the same
+    [model] and [train] settings; ``evaluate`` reports it next to PLDMM on the same episodes."""
+
+    steps: int = 0  # training steps; 0: [train].steps
+    mpc: bool = True  # also plan with the oracle (MPC doubles evaluate's cost)
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
 OPTIONAL_SECTIONS: dict[str, type] = {
+    "oracle": OracleConfig,
     "ppo": PPOConfig,
     "combo": COMBOConfig,
 }  # a stage runs when its table is given
@@ -63,8 +83,19 @@ class PipelineSpec:
     train: TrainConfig
     adapt: AdaptConfig
     evaluate: EvaluateConfig
+    oracle: OracleConfig | None = None
     ppo: PPOConfig | None = None
     combo: COMBOConfig | None = None
+
+    def oracle_configs(self) -> tuple[MetaModelConfig, TrainConfig]:
+        """The oracle's model and training settings: [model] and [train] with z the family's
+        true parameter vector (latent_dim = number of parameters)."""
+        if self.oracle is None:
+            raise PipelineError("this pipeline has no [oracle] table")
+        n_params = len(get_family(self.family).params)
+        model = dataclasses.replace(self.model, encoder="oracle", latent_dim=n_params)
+        steps = self.oracle.steps or self.train.steps
+        return model, dataclasses.replace(self.train, steps=steps)
 
 
 def _coerce(where: str, value, annotation):

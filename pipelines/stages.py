@@ -1,6 +1,7 @@
 """The stages of a PLDMM pipeline: each reads its upstream artifacts and commits one artifact.
 
-behavior -> collect -> train -> adapt -> evaluate  (DESIGN.md's data flow; paper §4, §5.3-5.4)
+behavior -> collect -> train [+ oracle] -> adapt -> evaluate [-> ppo, combo]
+(DESIGN.md's data flow; paper §4, §5.3-5.4; the policy stages are in :mod:`.policy_stages`)
 
 Each stage is a function ``(ctx, writer) -> None`` that writes files and metrics into the
 artifact being committed; :func:`run_stage` wraps it with the cache (a hit does no work) and the
@@ -9,13 +10,11 @@ atomic commit of :class:`lake.store.Lake`.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from importlib.metadata import version
 
 import gymnasium as gym
@@ -23,79 +22,42 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from lake.errors import LakeError, MissingArtifactError
 from lake.store import SCHEMA_VERSION, ArtifactWriter, Lake
 from lake.transitions import read_task, write_any
 from pldmm_offline.adaptation import PersonalizedModel, adapt
 from pldmm_offline.behavior import BehaviorPolicy, train_behavior
 from pldmm_offline.collection import collect_replay, collect_task, epsilon_of
-from pldmm_offline.combo import COMBO, train_combo
-from pldmm_offline.combo import Batch as ComboBatch
-from pldmm_offline.data import DataError, Transitions
+from pldmm_offline.data import Transitions
 from pldmm_offline.evaluation import Summary, episode_returns, mpc_return, prediction_error
-from pldmm_offline.families import TaskFamily, get_family, task_label
-from pldmm_offline.model import MetaModel, MetaModelConfig
+from pldmm_offline.families import task_label
 from pldmm_offline.planning import CEMConfig, CEMPlanner, RandomShootingConfig, RandomShootingMPC
-from pldmm_offline.ppo import policy_act, train_ppo_in_model
 from pldmm_offline.training import Trainer, build_model
 
-from .cache import STAGES, StageKey, plan
+from .cache import STAGES, plan
+from .context import (
+    StageContext,
+    StageOutcome,
+    action_dim,
+    dataset_tasks,
+    load_model,
+    load_personalized,
+    load_split,
+    seed_for,
+    task_ids,
+    task_vector,
+)
 from .errors import PipelineError
+from .policy_stages import stage_combo, stage_ppo
 from .progress import Reporter
-from .spec import PipelineSpec
+from .spec import OPTIONAL_SECTIONS, PipelineSpec
 
-
-@dataclass
-class StageContext:
-    lake: Lake
-    spec: PipelineSpec
-    keys: dict[str, StageKey]
-    reporter: Reporter
-
-    @property
-    def family(self) -> TaskFamily:
-        return get_family(self.spec.family)
-
-    def upstream(self, stage: str):
-        """The committed artifact of ``stage``; a clear error if it has not been run."""
-        k = self.keys[stage]
-        try:
-            art = self.lake.get(k.kind, k.key)
-        except MissingArtifactError:
-            if k.inputs.get("stage") == "import":
-                hint = "bring it in with `pldmm lake import`"
-            else:
-                hint = f"run `pldmm {stage}` or `pldmm run` first"
-            raise MissingArtifactError(
-                f"missing upstream artifact: stage {stage!r} ({k.kind}/{k.key}) is not in the "
-                f"lake; {hint}"
-            ) from None
-        problems = self.lake.verify_local([art])  # the copy the stage is about to read
-        if problems:
-            raise LakeError(
-                f"upstream artifact {k.kind}/{k.key} is damaged ({problems[0]}); "
-                "`pldmm lake verify` lists every problem"
-            )
-        return art
-
-
-@dataclass(frozen=True)
-class StageOutcome:
-    stage: str
-    key: str
-    cached: bool
-    seconds: float
-
-
-def task_ids(family: TaskFamily) -> list[tuple[str, str, dict]]:
-    """``(task_id, split, params)`` of every train and test task, in order."""
-    out = [(f"train-{i:02d}", "train", dict(t)) for i, t in enumerate(family.train_tasks)]
-    out += [(f"test-{i:02d}", "test", dict(t)) for i, t in enumerate(family.test_tasks)]
-    return out
-
-
-def _seed(base: int, *salt: int) -> int:
-    return int(np.random.SeedSequence([base, *salt]).generate_state(1)[0])
+__all__ = [  # the loaders that callers of the stages use too
+    "load_model",
+    "load_personalized",
+    "load_split",
+    "make_context",
+    "run_stage",
+]
 
 
 # ----- behavior ---------------------------------------------------------------------------
@@ -122,7 +84,7 @@ def stage_behavior(ctx: StageContext, w: ArtifactWriter) -> None:
         policy = train_behavior(env, cfg, callback=_BarCallback(bar))
     policy.save(w.file("policy.pt"))
     returns = episode_returns(
-        fam, fam.nominal, _act_numpy(policy), cfg.eval_episodes, _seed(cfg.seed, 1)
+        fam, fam.nominal, _act_numpy(policy), cfg.eval_episodes, seed_for(cfg.seed, 1)
     )
     w.metrics = {"return_mean": float(returns.mean()), "return_std": float(returns.std())}
 
@@ -141,6 +103,8 @@ def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
     if replay:
         policy, behavior_metrics = None, {}
         behavior_info = {"mode": "replay", **ctx.spec.behavior.to_dict()}
+    elif "behavior" not in ctx.keys:  # random data: every action is uniform
+        policy, behavior_info = None, {"mode": "uniform random"}
     else:
         policy, behavior_metrics = load_behavior(ctx)
         behavior_info = {
@@ -173,7 +137,7 @@ def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
             if unit.is_dir():
                 data = Transitions(**read_task(unit, task_id)[0])
             else:
-                seed = _seed(cfg.seed, i)
+                seed = seed_for(cfg.seed, i)
                 if replay:
                     data = collect_replay(fam, params, ctx.spec.behavior, n, seed, next_episode)
                 else:
@@ -208,64 +172,35 @@ def stage_collect(ctx: StageContext, w: ArtifactWriter) -> None:
     }
 
 
-def dataset_tasks(ctx: StageContext, split: str) -> list[dict]:
-    """The task entries (task_id, split, params, ...) of ``split`` in the dataset's tasks.json."""
-    art = ctx.upstream("collect")
-    tasks = json.loads(art.file("tasks.json").read_text())["tasks"]
-    return [t for t in tasks if t["split"] == split]
-
-
-def load_split(ctx: StageContext, split: str) -> list[tuple[dict, Transitions]]:
-    """``(task entry, validated Transitions)`` of every task of ``split`` in the dataset."""
-    path = ctx.upstream("collect").path
-    out = []
-    for t in dataset_tasks(ctx, split):
-        cols, _ = read_task(path, t["task_id"])
-        try:
-            out.append((t, Transitions(**cols).validate()))
-        except DataError as e:
-            raise DataError(f"task {t['task_id']!r}: {e}") from None
-    if not out:
-        raise DataError(f"the dataset has no {split} tasks")
-    return out
-
-
-def task_vector(family: TaskFamily, params: dict) -> np.ndarray:
-    """A task's parameters as a float32 vector in the family's parameter order."""
-    return np.array([float(params[p]) for p in family.params], np.float32)
-
-
-def action_dim(space: gym.Space) -> int:
-    return int(space.n) if isinstance(space, gym.spaces.Discrete) else int(np.prod(space.shape))
-
-
-# ----- train ------------------------------------------------------------------------------
-def stage_train(ctx: StageContext, w: ArtifactWriter) -> None:
+# ----- train and oracle -----------------------------------------------------------------
+def fit_model(ctx: StageContext, w: ArtifactWriter, stage: str, model_cfg, train_cfg) -> None:
+    """Train a meta-model on the training split (Algorithm 1) and write it into ``w``;
+    resumes from the last checkpoint of an interrupted run of the same key."""
     fam, spec = ctx.family, ctx.spec
     parts = load_split(ctx, "train")
     data = Transitions.concat([d for _, d in parts])
     # per-row true task parameters, for the oracle only (PLDMM never sees them)
     params = np.concatenate([np.tile(task_vector(fam, t["params"]), (len(d), 1)) for t, d in parts])
-    task_params = params if spec.model.encoder == "oracle" else None
+    task_params = params if model_cfg.encoder == "oracle" else None
     # per-row training-task index, for the onehot and supervised baselines only
     index = np.concatenate([np.full(len(d), i) for i, (_, d) in enumerate(parts)])
-    task_index = index if spec.model.encoder in ("onehot", "supervised") else None
+    task_index = index if model_cfg.encoder in ("onehot", "supervised") else None
     space = fam.env(fam.nominal).action_space
     model = build_model(
         data,
         action_dim(space),
-        spec.model,
-        seed=spec.train.seed,
+        model_cfg,
+        seed=train_cfg.seed,
         task_params=task_params,
         task_index=task_index,
     )
     trainer = Trainer(
-        model, data, spec.train, spec.device, task_params=task_params, task_index=task_index
+        model, data, train_cfg, spec.device, task_params=task_params, task_index=task_index
     )
-    ckpt = ctx.lake.work_dir(ctx.keys["train"].kind, ctx.keys["train"].key) / "checkpoint.pt"
+    ckpt = ctx.lake.work_dir(ctx.keys[stage].kind, ctx.keys[stage].key) / "checkpoint.pt"
     if ckpt.is_file():
         trainer.load_state_dict(torch.load(ckpt, weights_only=True, map_location=spec.device))
-        ctx.reporter.log(f"train: resuming from checkpoint at step {trainer.step}")
+        ctx.reporter.log(f"{stage}: resuming from checkpoint at step {trainer.step}")
 
     def save_checkpoint(t: Trainer) -> None:
         tmp = ckpt.with_suffix(".tmp")
@@ -273,7 +208,8 @@ def stage_train(ctx: StageContext, w: ArtifactWriter) -> None:
         os.replace(tmp, ckpt)  # a kill mid-save leaves the previous checkpoint intact
 
     start, t0 = trainer.step, time.perf_counter()
-    with ctx.reporter.bar("train: meta-model", spec.train.steps) as bar:
+    what = "meta-model" if stage == "train" else "oracle (true parameters as z)"
+    with ctx.reporter.bar(f"{stage}: {what}", train_cfg.steps) as bar:
         bar.update(trainer.step)
         history = trainer.run(on_checkpoint=save_checkpoint, on_progress=lambda s, _: bar.update(s))
     elapsed = time.perf_counter() - t0
@@ -284,7 +220,7 @@ def stage_train(ctx: StageContext, w: ArtifactWriter) -> None:
                 "obs_dim": data.obs_dim,
                 "action_dim": action_dim(space),
                 "discrete": data.discrete,
-                "config": spec.model.to_dict(),
+                "config": model_cfg.to_dict(),
             },
             indent=2,
         )
@@ -297,14 +233,13 @@ def stage_train(ctx: StageContext, w: ArtifactWriter) -> None:
     }
 
 
-def load_model(ctx: StageContext) -> MetaModel:
-    art = ctx.upstream("train")
-    info = json.loads(art.file("model.json").read_text())
-    model = MetaModel(
-        info["obs_dim"], info["action_dim"], info["discrete"], MetaModelConfig(**info["config"])
-    )
-    model.load_state_dict(torch.load(art.file("model.pt"), weights_only=True, map_location="cpu"))
-    return model.eval()
+def stage_train(ctx: StageContext, w: ArtifactWriter) -> None:
+    fit_model(ctx, w, "train", ctx.spec.model, ctx.spec.train)
+
+
+def stage_oracle(ctx: StageContext, w: ArtifactWriter) -> None:
+    """The oracle baseline: the same decoder trained with the true parameters as z."""
+    fit_model(ctx, w, "oracle", *ctx.spec.oracle_configs())
 
 
 # ----- adapt ------------------------------------------------------------------------------
@@ -312,19 +247,11 @@ def stage_adapt(ctx: StageContext, w: ArtifactWriter) -> None:
     model = load_model(ctx)
     latents = {}
     for i, (task, data) in enumerate(load_split(ctx, "test")):
-        rng = np.random.default_rng(_seed(ctx.spec.adapt.seed, i))
+        rng = np.random.default_rng(seed_for(ctx.spec.adapt.seed, i))
         pm = adapt(model, data, rng, task_vector(ctx.family, task["params"]))
         latents[task["task_id"]] = {"z": pm.z, "initial_states": pm.initial_states}
     torch.save(latents, w.file("latents.pt"))
     w.metrics = {tid: {"members": int(v["z"].shape[0])} for tid, v in latents.items()}
-
-
-def load_personalized(ctx: StageContext) -> dict[str, PersonalizedModel]:
-    model = load_model(ctx)
-    latents = torch.load(ctx.upstream("adapt").file("latents.pt"), weights_only=True)
-    return {
-        tid: PersonalizedModel(model, v["z"], v["initial_states"]) for tid, v in latents.items()
-    }
 
 
 # ----- evaluate ---------------------------------------------------------------------------
@@ -343,177 +270,67 @@ def make_planner(ctx: StageContext, pm: PersonalizedModel, params: dict, seed: i
     return CEMPlanner(pm, reward_fn, fam.termination_fn, low, high, cem, generator)
 
 
-def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
+def evaluate_model(ctx: StageContext, i: int, params: dict, pm: PersonalizedModel, mpc: bool):
+    """§5.3 prediction error and §5.4 MPC return of one personalized model in test task ``i``.
+
+    The seeds depend on the task only, so two models evaluated on one task see the same
+    episodes and the same random actions (a paired comparison)."""
     cfg, fam = ctx.spec.evaluate, ctx.family
+    steps = cfg.max_episode_steps or None
+    pe = prediction_error(fam, params, pm, cfg.prediction_repeats, seed_for(cfg.seed, i, 0), steps)
+    row = {
+        "prediction_error": Summary.of(pe.accumulated).to_dict(),
+        "prediction_error_per_step": Summary.of(pe.per_step).to_dict(),
+    }
+    if mpc:
+        planner = make_planner(ctx, pm, params, seed_for(cfg.seed, i, 1))
+        ret, per_repeat = mpc_return(
+            fam,
+            params,
+            planner.act,
+            cfg.mpc_episodes,
+            cfg.mpc_repeats,
+            seed_for(cfg.seed, i, 2),
+            steps,
+        )
+        row |= {"mpc_return": ret.to_dict(), "mpc_returns": per_repeat.tolist()}
+    return row
+
+
+def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
+    fam = ctx.family
     models = load_personalized(ctx)
+    oracle = ctx.spec.oracle
+    planning = ctx.spec.evaluate.mpc_episodes > 0  # 0: prediction error only
+    if oracle is not None:  # the oracle's "adaptation": z from the task's true parameters
+        oracle_model = load_model(ctx, "oracle")
+        test = {t["task_id"]: (t, d) for t, d in load_split(ctx, "test")}
     tasks = {t["task_id"]: t["params"] for t in dataset_tasks(ctx, "test")}
     results = []
     with ctx.reporter.bar(f"evaluate: {len(tasks)} test tasks", len(tasks)) as bar:
         for i, (tid, params) in enumerate(tasks.items()):
-            pm = models[tid]
-            steps = cfg.max_episode_steps or None
-            pe = prediction_error(
-                fam, params, pm, cfg.prediction_repeats, _seed(cfg.seed, i, 0), steps
-            )
-            planner = make_planner(ctx, pm, params, _seed(cfg.seed, i, 1))
-            ret, per_repeat = mpc_return(
-                fam,
-                params,
-                planner.act,
-                cfg.mpc_episodes,
-                cfg.mpc_repeats,
-                _seed(cfg.seed, i, 2),
-                steps,
-            )
-            results.append(
-                {
-                    "task_id": tid,
-                    "params": params,
-                    "param": float(params[fam.params[0]]),
-                    "in_range": fam.in_range(params),
-                    "prediction_error": Summary.of(pe.accumulated).to_dict(),
-                    "prediction_error_per_step": Summary.of(pe.per_step).to_dict(),
-                    "mpc_return": ret.to_dict(),
-                    "mpc_returns": per_repeat.tolist(),
-                }
-            )
+            row = {
+                "task_id": tid,
+                "params": params,
+                "param": float(params[fam.params[0]]),
+                "in_range": fam.in_range(params),
+                **evaluate_model(ctx, i, params, models[tid], mpc=planning),
+            }
+            if oracle is not None:
+                rng = np.random.default_rng(seed_for(ctx.spec.adapt.seed, i))
+                pm = adapt(oracle_model, test[tid][1], rng, task_vector(fam, params))
+                row["oracle"] = evaluate_model(ctx, i, params, pm, mpc=planning and oracle.mpc)
+            results.append(row)
             bar.advance()
     w.file("results.json").write_text(json.dumps(results, indent=2))
     w.metrics = {"results": results}
-
-
-# ----- ppo --------------------------------------------------------------------------------
-def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
-    """PPO inside each test task's personalized model, evaluated in the true test env (§5.4)."""
-    cfg, fam = ctx.spec.ppo, ctx.family
-    models = load_personalized(ctx)
-    tasks = dataset_tasks(ctx, "test")
-    results = []
-    for i, t in enumerate(tasks):
-        tid, params = t["task_id"], t["params"]
-        run_cfg = dataclasses.replace(cfg, seed=_seed(cfg.seed, i))
-        with ctx.reporter.bar(f"ppo: {tid} in the model", cfg.timesteps) as bar:
-            agent, curve = train_ppo_in_model(models[tid], fam, params, run_cfg, bar.update)
-        torch.save(agent.policy.state_dict(), w.file(f"ppo-{tid}.pt"))
-        ret, per_repeat = mpc_return(
-            fam,
-            params,
-            policy_act(agent),
-            cfg.eval_episodes,
-            cfg.eval_repeats,
-            _seed(cfg.seed, i, 2),
-            ctx.spec.evaluate.max_episode_steps or None,
-        )
-        results.append(
-            {
-                "task_id": tid,
-                "params": params,
-                "ppo_return": ret.to_dict(),
-                "ppo_returns": per_repeat.tolist(),
-                "learning_curve": curve,
-            }
-        )
-    w.file("results.json").write_text(json.dumps(results, indent=2))
-    w.metrics = {"results": [{k: r[k] for k in ("task_id", "ppo_return")} for r in results]}
-
-
-# ----- combo ------------------------------------------------------------------------------
-def task_reward(fam: TaskFamily, pm: PersonalizedModel, params: dict):
-    """The reward a policy optimizes for a test task: the model's inferred reward when the
-    reward is what varies (§5.1.2), else the task's known reward (the paper's setting, §5.1)."""
-    return pm.reward_fn() if pm.learns_reward else fam.reward_fn_for(params)
-
-
-def _real_batch(fam: TaskFamily, reward_fn, data: Transitions, relabel: bool) -> ComboBatch:
-    obs, act, nxt = (torch.as_tensor(getattr(data, k)) for k in ("obs", "action", "next_obs"))
-    if relabel:  # another task's transitions: the test task's reward and termination
-        reward = reward_fn(obs, act, nxt)
-        done = fam.termination_fn(obs, act, nxt).float()
-    else:
-        reward = torch.as_tensor(data.reward)
-        done = torch.as_tensor(data.terminated).float()
-    return ComboBatch(obs, act, reward, nxt, done)
-
-
-def stage_combo(ctx: StageContext, w: ArtifactWriter) -> None:
-    """COMBO per test task with the personalized model (§4.3), evaluated in the true env."""
-    cfg, fam = ctx.spec.combo, ctx.family
-    space = fam.env(fam.nominal).action_space
-    if not isinstance(space, gym.spaces.Box):
-        raise PipelineError(f"COMBO needs continuous actions; {fam.name} has {space}")
-    models = load_personalized(ctx)
-    train_parts = load_split(ctx, "train") if cfg.use_train_data else []
-    work = ctx.lake.work_dir(ctx.keys["combo"].kind, ctx.keys["combo"].key)
-    results = []
-    for i, (task, data) in enumerate(load_split(ctx, "test")):
-        tid, params = task["task_id"], task["params"]
-        reward_fn = task_reward(fam, models[tid], params)
-        parts = [_real_batch(fam, reward_fn, data, relabel=False)]
-        parts += [_real_batch(fam, reward_fn, d, relabel=True) for _, d in train_parts]
-        real = ComboBatch(*(torch.cat([getattr(p, f) for p in parts]) for f in ComboBatch._fields))
-        run_cfg = dataclasses.replace(cfg, seed=_seed(cfg.seed, i))
-        combo = COMBO(
-            models[tid],
-            real,
-            reward_fn,
-            fam.termination_fn,
-            space.low,
-            space.high,
-            run_cfg,
-        )
-        ckpt = work / f"{tid}.pt"
-        if ckpt.is_file():
-            combo.load_state_dict(torch.load(ckpt, weights_only=True))
-            ctx.reporter.log(f"combo: {tid} resuming at gradient step {combo.step}")
-
-        def save(c: COMBO, ckpt=ckpt) -> None:
-            tmp = ckpt.with_suffix(".tmp")
-            torch.save(c.state_dict(), tmp)
-            os.replace(tmp, ckpt)
-
-        def evaluate(c: COMBO, params=params, i=i) -> float:
-            returns = episode_returns(
-                fam,
-                params,
-                c.act,
-                cfg.eval_episodes,
-                _seed(cfg.seed, i, 3),
-                ctx.spec.evaluate.max_episode_steps or None,
-            )
-            return float(returns.mean())
-
-        with ctx.reporter.bar(f"combo: {tid}", cfg.steps) as bar:
-            bar.update(combo.step)
-            curve = train_combo(combo, evaluate, save, bar.update)
-        torch.save(combo.actor.state_dict(), w.file(f"combo-{tid}.pt"))
-        ev = ctx.spec.evaluate
-        ret, per_repeat = mpc_return(
-            fam,
-            params,
-            combo.act,
-            ev.mpc_episodes,
-            ev.mpc_repeats,
-            _seed(cfg.seed, i, 2),
-            ev.max_episode_steps or None,
-        )
-        results.append(
-            {
-                "task_id": tid,
-                "params": params,
-                "combo_return": ret.to_dict(),
-                "combo_returns": per_repeat.tolist(),
-                "learning_curve": curve,
-                "model_transitions_dropped": combo.dropped,
-            }
-        )
-    w.file("results.json").write_text(json.dumps(results, indent=2))
-    w.metrics = {"results": [{k: r[k] for k in ("task_id", "combo_return")} for r in results]}
 
 
 STAGE_FUNCTIONS: dict[str, Callable[[StageContext, ArtifactWriter], None]] = {
     "behavior": stage_behavior,
     "collect": stage_collect,
     "train": stage_train,
+    "oracle": stage_oracle,
     "adapt": stage_adapt,
     "evaluate": stage_evaluate,
     "ppo": stage_ppo,
@@ -534,8 +351,10 @@ def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcom
     if stage not in ctx.keys:
         why = (
             f"add a [{stage}] table to the pipeline file"
-            if stage in ("ppo", "combo")
+            if stage in OPTIONAL_SECTIONS
             else f"it trains on the imported dataset {ctx.spec.dataset}"
+            if ctx.spec.dataset is not None
+            else "random data needs no behavior policy"
         )
         raise PipelineError(f"stage {stage!r} does not run in this pipeline: {why}")
     k = ctx.keys[stage]

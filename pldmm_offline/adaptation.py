@@ -123,7 +123,9 @@ def adapt(
 
     The context's position in its trajectory is drawn uniformly (§4.1: "fixed or randomly
     selected"). ``task_params`` (P,) is used by the oracle only, which takes the true
-    parameters as its latent instead of inferring them.
+    parameters as its latent instead of inferring them. The oracle and the one-hot baseline
+    have one latent for the whole task, so they get a single member (K identical members would
+    give the same predictions at K times the cost); the initial states stay one per trajectory.
     """
     model.eval()
     starts, lengths = test_data.episode_bounds()
@@ -136,15 +138,14 @@ def adapt(
     if model.cfg.encoder == "oracle":  # the true parameters (P,), one copy per trajectory
         if task_params is None:
             raise ValueError("the oracle adapts from the true task parameters")
-        task = torch.as_tensor(task_params, dtype=torch.float32).expand(len(starts), -1)
-        z = model.oracle_latent(task)
+        z = model.oracle_latent(torch.as_tensor(task_params, dtype=torch.float32)[None])
     elif model.cfg.encoder == "onehot":  # the training code that predicts the test data best
         codes = model.onehot_latent(torch.arange(int(model.num_codes)))  # (C, Z)
         obs, act, nxt = cols["obs"], cols["action"], cols["next_obs"]
         errors = torch.stack(
             [((model.next_obs(c.expand(len(obs), -1), obs, act) - nxt) ** 2).mean() for c in codes]
         )
-        z = codes[int(errors.argmin())].expand(len(starts), -1)
+        z = codes[int(errors.argmin())][None]
     else:
         ctx = (cols[k][rows] for k in ("obs", "action", "next_obs", "reward"))
         z = model.encode(*ctx)  # (K, Z)

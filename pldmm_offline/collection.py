@@ -53,13 +53,19 @@ def epsilon_of(quality: str) -> float:
 def collect_task(
     family: TaskFamily,
     task: Params,
-    policy: Callable[[np.ndarray], np.ndarray],
+    policy: Callable[[np.ndarray], np.ndarray] | None,
     trajectories: int,
     epsilon: float,
     seed: int,
     first_episode_id: int = 0,
 ) -> Transitions:
-    """``trajectories`` ε-mixed episodes in ``task``; episode ids start at ``first_episode_id``."""
+    """``trajectories`` ε-mixed episodes in ``task``; episode ids start at ``first_episode_id``.
+
+    ``policy=None`` takes uniformly random actions (ε = 1, the "random" quality) without a
+    behavior policy; it draws the same random numbers as any policy at ε = 1, so the data are
+    the same."""
+    if policy is None and epsilon < 1.0:
+        raise ValueError(f"epsilon = {epsilon} < 1 needs a behavior policy")
     ss = np.random.SeedSequence(seed)
     reset_seeds = ss.spawn(1)[0].generate_state(trajectories)
     rng = np.random.default_rng(ss.spawn(2)[1])
@@ -72,12 +78,12 @@ def collect_task(
     out = EpisodeBuilder()
     while active.any():
         idx = np.flatnonzero(active)
-        actions = np.asarray(policy(obs[idx]))
         coin = rng.random(len(idx)) < epsilon
         if discrete:
             random_actions = rng.integers(0, space.n, size=len(idx))
         else:
             random_actions = rng.uniform(space.low, space.high, size=(len(idx), *space.shape))
+        actions = random_actions if policy is None else np.asarray(policy(obs[idx]))
         actions = np.where(coin.reshape(-1, *([1] * (actions.ndim - 1))), random_actions, actions)
         nxt = np.empty((len(idx), obs.shape[1]), np.float32)
         rew = np.empty(len(idx), np.float32)

@@ -22,7 +22,7 @@ class EvaluateConfig:
     """Budgets of the two protocols; defaults are the paper's (§5.3, §5.4)."""
 
     prediction_repeats: int = 200  # §5.3: episodes per test task
-    mpc_episodes: int = 20  # §5.4: episodes per repeat
+    mpc_episodes: int = 20  # §5.4: episodes per repeat; 0: prediction error only
     mpc_repeats: int = 5  # §5.4
     candidates: int = 200  # MPC candidates C (§4.3; CaDM/PerSim use 200)
     horizon: int = 30  # MPC horizon h (§4.3; CaDM/PerSim use 30)
@@ -32,6 +32,15 @@ class EvaluateConfig:
     planning_precision: Literal["fp32", "bf16"] = "fp32"  # the planner's decoder copy
     max_episode_steps: int = 0  # 0: the family's horizon; quick pipelines may shorten it
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.prediction_repeats < 1:
+            raise ValueError(f"prediction_repeats must be >= 1, got {self.prediction_repeats}")
+        if self.mpc_episodes < 0 or self.mpc_repeats < 1:
+            raise ValueError(
+                f"need mpc_episodes >= 0 and mpc_repeats >= 1, got {self.mpc_episodes} and "
+                f"{self.mpc_repeats}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -334,15 +334,16 @@ class MetaModel(nn.Module):
 
         ``freeze_encoder`` stops gradients at z (the supervised encoder's second phase).
         """
-        n = batch.ctx_obs.shape[1]
+        # the oracle and one-hot latents are one per task: their N contexts would all give the
+        # same z, predictions and loss (L_meta = 0), so they are decoded once (N = 1)
         if self.cfg.encoder == "oracle":
             if batch.task is None:
                 raise ValueError("the oracle needs the true task parameters in the batch")
-            z = self.oracle_latent(batch.task)[:, None].expand(-1, n, -1)  # (B, N, P)
+            z = self.oracle_latent(batch.task)[:, None]  # (B, 1, P)
         elif self.cfg.encoder == "onehot":
             if batch.task_index is None:
                 raise ValueError("the one-hot baseline needs task labels in the batch")
-            z = self.onehot_latent(batch.task_index)[:, None].expand(-1, n, -1)  # (B, N, Z)
+            z = self.onehot_latent(batch.task_index)[:, None]  # (B, 1, Z)
         else:
             ctx = (batch.ctx_obs, batch.ctx_action, batch.ctx_next_obs, batch.ctx_reward)
             z = self.encode(*ctx)  # (B, N, Z)

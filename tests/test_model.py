@@ -197,3 +197,24 @@ def test_reward_varying_model_infers_the_task_reward_from_contexts():
         shared = model.next_obs(None, cols["obs"][:50], cols["action"][:50])
     assert right < 0.25 * wrong, (right, wrong)
     assert float((shared - cols["next_obs"][:50]).abs().mean()) < 0.05  # the shared s' model
+
+
+def test_oracle_decodes_once_and_its_loss_equals_the_n_context_loss():
+    """The oracle's z is the same for all N contexts, so Eq. 2 over N identical predictions
+    (L_meta = 0, the NLL a mean of equal terms) equals the one-context loss it computes."""
+    import dataclasses
+
+    from pldmm_offline.model import gaussian_nll
+
+    cfg = dataclasses.replace(SMALL, encoder="oracle", latent_dim=1)
+    model = MetaModel(2, 2, False, cfg)
+    b = batch(n=4)
+    b = b._replace(task=torch.tensor([[0.3], [-1.0], [2.0]]))
+    got = model.loss(b)
+    z = model.oracle_latent(b.task)[:, None, None].expand(-1, b.obs.shape[1], 4, -1)
+    sa = torch.cat([model.obs_norm(b.obs), model.action_features(b.action)], dim=-1)
+    mean, log_std = model.decoder(torch.cat([z, sa[:, :, None].expand(-1, -1, 4, -1)], -1))
+    target = model.delta_norm(b.next_obs - b.obs)[:, :, None]
+    want = gaussian_nll(mean, log_std, target) + model.decoder.bound_penalty()
+    torch.testing.assert_close(got.pred, want, rtol=1e-5, atol=1e-6)
+    assert float(got.meta.detach()) == 0.0

@@ -228,3 +228,43 @@ def test_task_inference_switches_run_from_a_pipeline(tmp_path, tiny_doc, encoder
         assert spec.model.latent_dim == 1  # the one parameter, force
     result = run_pipeline(spec, Lake(tmp_path / "lake"), reporter=Reporter(enabled=False))
     assert all(math.isfinite(r["prediction_error"]["mean"]) for r in result.results)
+
+
+def test_oracle_is_reported_next_to_pldmm_by_evaluate(tmp_path, tiny_doc):
+    """[oracle]: its own model artifact, and evaluate's rows gain the oracle's errors."""
+    from pipelines.runner import run_pipeline
+
+    tiny_doc["oracle"] = {"steps": 15, "mpc": False}
+    spec = spec_from_dict(tiny_doc)
+    keys = plan(spec)
+    assert keys["evaluate"].inputs["upstream"]["oracle"] == keys["oracle"].key
+    assert keys["train"].key == plan(spec_from_dict({**tiny_doc, "oracle": {}}))["train"].key
+    lake = Lake(tmp_path / "lake")
+    result = run_pipeline(spec, lake, reporter=Reporter(enabled=False))
+    ctx = make_context(lake, spec, Reporter(enabled=False))
+    oracle = load_model(ctx, "oracle")
+    assert oracle.cfg.encoder == "oracle" and oracle.cfg.latent_dim == 1
+    assert json.loads(lake.get("models", keys["oracle"].key).file("history.json").read_text())
+    for row in result.to_json()["results"]:
+        o = row["oracle"]
+        assert math.isfinite(o["prediction_error"]["mean"]) and "mpc_return" not in o
+    # a stage without its table is refused with the way to enable it
+    del tiny_doc["oracle"]
+    ctx = make_context(lake, spec_from_dict(tiny_doc), Reporter(enabled=False))
+    with pytest.raises(PipelineError, match=r"add a \[oracle\] table"):
+        run_stage(ctx, "oracle")
+
+
+def test_random_data_needs_no_behavior_policy(tmp_path, tiny_doc):
+    tiny_doc["collect"]["quality"] = "random"
+    spec = spec_from_dict(tiny_doc)
+    keys = plan(spec)
+    assert "behavior" not in keys and keys["collect"].inputs["upstream"] == {}
+    lake = Lake(tmp_path / "lake")
+    ctx = make_context(lake, spec, Reporter(enabled=False))
+    run_stage(ctx, "collect")  # no behavior artifact in the lake
+    doc = json.loads(lake.get("datasets", keys["collect"].key).file("tasks.json").read_text())
+    assert doc["provenance"]["epsilon"] == 1.0
+    assert doc["provenance"]["behavior"] == {"mode": "uniform random"}
+    with pytest.raises(PipelineError, match="random data needs no behavior policy"):
+        run_stage(ctx, "behavior")

@@ -1,0 +1,130 @@
+"""What every stage shares: the stage context and the loaders of upstream artifacts.
+
+Stages (:mod:`pipelines.stages`, :mod:`pipelines.policy_stages`) read their inputs only through
+these helpers, so every read goes through :meth:`StageContext.upstream`, which checks the
+artifact's files against its manifest before anything uses them.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from lake.errors import LakeError, MissingArtifactError
+from lake.store import Lake
+from lake.transitions import read_task
+from pldmm_offline.adaptation import PersonalizedModel
+from pldmm_offline.data import DataError, Transitions
+from pldmm_offline.families import TaskFamily, get_family
+from pldmm_offline.model import MetaModel, MetaModelConfig
+
+from .cache import StageKey
+from .progress import Reporter
+from .spec import PipelineSpec
+
+
+@dataclass
+class StageContext:
+    lake: Lake
+    spec: PipelineSpec
+    keys: dict[str, StageKey]
+    reporter: Reporter
+
+    @property
+    def family(self) -> TaskFamily:
+        return get_family(self.spec.family)
+
+    def upstream(self, stage: str):
+        """The committed artifact of ``stage``; a clear error if it has not been run."""
+        k = self.keys[stage]
+        try:
+            art = self.lake.get(k.kind, k.key)
+        except MissingArtifactError:
+            if k.inputs.get("stage") == "import":
+                hint = "bring it in with `pldmm lake import`"
+            else:
+                hint = f"run `pldmm {stage}` or `pldmm run` first"
+            raise MissingArtifactError(
+                f"missing upstream artifact: stage {stage!r} ({k.kind}/{k.key}) is not in the "
+                f"lake; {hint}"
+            ) from None
+        problems = self.lake.verify_local([art])  # the copy the stage is about to read
+        if problems:
+            raise LakeError(
+                f"upstream artifact {k.kind}/{k.key} is damaged ({problems[0]}); "
+                "`pldmm lake verify` lists every problem"
+            )
+        return art
+
+
+@dataclass(frozen=True)
+class StageOutcome:
+    stage: str
+    key: str
+    cached: bool
+    seconds: float
+
+
+def task_ids(family: TaskFamily) -> list[tuple[str, str, dict]]:
+    """``(task_id, split, params)`` of every train and test task, in order."""
+    out = [(f"train-{i:02d}", "train", dict(t)) for i, t in enumerate(family.train_tasks)]
+    out += [(f"test-{i:02d}", "test", dict(t)) for i, t in enumerate(family.test_tasks)]
+    return out
+
+
+def seed_for(base: int, *salt: int) -> int:
+    return int(np.random.SeedSequence([base, *salt]).generate_state(1)[0])
+
+
+def dataset_tasks(ctx: StageContext, split: str) -> list[dict]:
+    """The task entries (task_id, split, params, ...) of ``split`` in the dataset's tasks.json."""
+    art = ctx.upstream("collect")
+    tasks = json.loads(art.file("tasks.json").read_text())["tasks"]
+    return [t for t in tasks if t["split"] == split]
+
+
+def load_split(ctx: StageContext, split: str) -> list[tuple[dict, Transitions]]:
+    """``(task entry, validated Transitions)`` of every task of ``split`` in the dataset."""
+    path = ctx.upstream("collect").path
+    out = []
+    for t in dataset_tasks(ctx, split):
+        cols, _ = read_task(path, t["task_id"])
+        try:
+            out.append((t, Transitions(**cols).validate()))
+        except DataError as e:
+            raise DataError(f"task {t['task_id']!r}: {e}") from None
+    if not out:
+        raise DataError(f"the dataset has no {split} tasks")
+    return out
+
+
+def task_vector(family: TaskFamily, params: dict) -> np.ndarray:
+    """A task's parameters as a float32 vector in the family's parameter order."""
+    return np.array([float(params[p]) for p in family.params], np.float32)
+
+
+def action_dim(space: gym.Space) -> int:
+    return int(space.n) if isinstance(space, gym.spaces.Discrete) else int(np.prod(space.shape))
+
+
+def load_model(ctx: StageContext, stage: str = "train") -> MetaModel:
+    """The meta-model trained by ``stage`` (``train``, or ``oracle``), in eval mode."""
+    art = ctx.upstream(stage)
+    info = json.loads(art.file("model.json").read_text())
+    model = MetaModel(
+        info["obs_dim"], info["action_dim"], info["discrete"], MetaModelConfig(**info["config"])
+    )
+    model.load_state_dict(torch.load(art.file("model.pt"), weights_only=True, map_location="cpu"))
+    return model.eval()
+
+
+def load_personalized(ctx: StageContext) -> dict[str, PersonalizedModel]:
+    model = load_model(ctx)
+    latents = torch.load(ctx.upstream("adapt").file("latents.pt"), weights_only=True)
+    return {
+        tid: PersonalizedModel(model, v["z"], v["initial_states"]) for tid, v in latents.items()
+    }

@@ -1,0 +1,151 @@
+"""Policy-generation stages on the personalized models (§4.3, §5.4): PPO inside the model
+("OURS + PPO") and COMBO with conservative critics. Both evaluate in the true test env."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import gymnasium as gym
+import torch
+
+from lake.store import ArtifactWriter
+from pldmm_offline.adaptation import PersonalizedModel
+from pldmm_offline.combo import COMBO, train_combo
+from pldmm_offline.combo import Batch as ComboBatch
+from pldmm_offline.data import Transitions
+from pldmm_offline.evaluation import episode_returns, mpc_return
+from pldmm_offline.families import TaskFamily
+from pldmm_offline.ppo import policy_act, train_ppo_in_model
+
+from .context import StageContext, dataset_tasks, load_personalized, load_split, seed_for
+from .errors import PipelineError
+
+
+# ----- ppo --------------------------------------------------------------------------------
+def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
+    """PPO inside each test task's personalized model, evaluated in the true test env (§5.4)."""
+    cfg, fam = ctx.spec.ppo, ctx.family
+    models = load_personalized(ctx)
+    tasks = dataset_tasks(ctx, "test")
+    results = []
+    for i, t in enumerate(tasks):
+        tid, params = t["task_id"], t["params"]
+        run_cfg = dataclasses.replace(cfg, seed=seed_for(cfg.seed, i))
+        with ctx.reporter.bar(f"ppo: {tid} in the model", cfg.timesteps) as bar:
+            agent, curve = train_ppo_in_model(models[tid], fam, params, run_cfg, bar.update)
+        torch.save(agent.policy.state_dict(), w.file(f"ppo-{tid}.pt"))
+        ret, per_repeat = mpc_return(
+            fam,
+            params,
+            policy_act(agent),
+            cfg.eval_episodes,
+            cfg.eval_repeats,
+            seed_for(cfg.seed, i, 2),
+            ctx.spec.evaluate.max_episode_steps or None,
+        )
+        results.append(
+            {
+                "task_id": tid,
+                "params": params,
+                "ppo_return": ret.to_dict(),
+                "ppo_returns": per_repeat.tolist(),
+                "learning_curve": curve,
+            }
+        )
+    w.file("results.json").write_text(json.dumps(results, indent=2))
+    w.metrics = {"results": [{k: r[k] for k in ("task_id", "ppo_return")} for r in results]}
+
+
+# ----- combo ------------------------------------------------------------------------------
+def task_reward(fam: TaskFamily, pm: PersonalizedModel, params: dict):
+    """The reward a policy optimizes for a test task: the model's inferred reward when the
+    reward is what varies (§5.1.2), else the task's known reward (the paper's setting, §5.1)."""
+    return pm.reward_fn() if pm.learns_reward else fam.reward_fn_for(params)
+
+
+def _real_batch(fam: TaskFamily, reward_fn, data: Transitions, relabel: bool) -> ComboBatch:
+    obs, act, nxt = (torch.as_tensor(getattr(data, k)) for k in ("obs", "action", "next_obs"))
+    if relabel:  # another task's transitions: the test task's reward and termination
+        reward = reward_fn(obs, act, nxt)
+        done = fam.termination_fn(obs, act, nxt).float()
+    else:
+        reward = torch.as_tensor(data.reward)
+        done = torch.as_tensor(data.terminated).float()
+    return ComboBatch(obs, act, reward, nxt, done)
+
+
+def stage_combo(ctx: StageContext, w: ArtifactWriter) -> None:
+    """COMBO per test task with the personalized model (§4.3), evaluated in the true env."""
+    cfg, fam = ctx.spec.combo, ctx.family
+    space = fam.env(fam.nominal).action_space
+    if not isinstance(space, gym.spaces.Box):
+        raise PipelineError(f"COMBO needs continuous actions; {fam.name} has {space}")
+    models = load_personalized(ctx)
+    train_parts = load_split(ctx, "train") if cfg.use_train_data else []
+    work = ctx.lake.work_dir(ctx.keys["combo"].kind, ctx.keys["combo"].key)
+    results = []
+    for i, (task, data) in enumerate(load_split(ctx, "test")):
+        tid, params = task["task_id"], task["params"]
+        reward_fn = task_reward(fam, models[tid], params)
+        parts = [_real_batch(fam, reward_fn, data, relabel=False)]
+        parts += [_real_batch(fam, reward_fn, d, relabel=True) for _, d in train_parts]
+        real = ComboBatch(*(torch.cat([getattr(p, f) for p in parts]) for f in ComboBatch._fields))
+        run_cfg = dataclasses.replace(cfg, seed=seed_for(cfg.seed, i))
+        combo = COMBO(
+            models[tid],
+            real,
+            reward_fn,
+            fam.termination_fn,
+            space.low,
+            space.high,
+            run_cfg,
+        )
+        ckpt = work / f"{tid}.pt"
+        if ckpt.is_file():
+            combo.load_state_dict(torch.load(ckpt, weights_only=True))
+            ctx.reporter.log(f"combo: {tid} resuming at gradient step {combo.step}")
+
+        def save(c: COMBO, ckpt=ckpt) -> None:
+            tmp = ckpt.with_suffix(".tmp")
+            torch.save(c.state_dict(), tmp)
+            os.replace(tmp, ckpt)
+
+        def evaluate(c: COMBO, params=params, i=i) -> float:
+            returns = episode_returns(
+                fam,
+                params,
+                c.act,
+                cfg.eval_episodes,
+                seed_for(cfg.seed, i, 3),
+                ctx.spec.evaluate.max_episode_steps or None,
+            )
+            return float(returns.mean())
+
+        with ctx.reporter.bar(f"combo: {tid}", cfg.steps) as bar:
+            bar.update(combo.step)
+            curve = train_combo(combo, evaluate, save, bar.update)
+        torch.save(combo.actor.state_dict(), w.file(f"combo-{tid}.pt"))
+        ev = ctx.spec.evaluate
+        ret, per_repeat = mpc_return(
+            fam,
+            params,
+            combo.act,
+            ev.mpc_episodes or cfg.eval_episodes,  # [evaluate] may plan no episodes
+            ev.mpc_repeats,
+            seed_for(cfg.seed, i, 2),
+            ev.max_episode_steps or None,
+        )
+        results.append(
+            {
+                "task_id": tid,
+                "params": params,
+                "combo_return": ret.to_dict(),
+                "combo_returns": per_repeat.tolist(),
+                "learning_curve": curve,
+                "model_transitions_dropped": combo.dropped,
+            }
+        )
+    w.file("results.json").write_text(json.dumps(results, indent=2))
+    w.metrics = {"results": [{k: r[k] for k in ("task_id", "combo_return")} for r in results]}
