@@ -151,6 +151,15 @@ def test_bench_commands_print_their_json_fields():
     )
     r = runner.invoke(app, ["bench", "mpc", "--setting", "cartpole_force"])
     assert r.exit_code == 2 and "continuous actions" in r.stderr
+    r = runner.invoke(
+        app, ["bench", "collect", "--setting", "cartpole_force", "--trajectories", "2", "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["counterpart"] == "CartPole-v1" and doc["counterpart_random_steps_per_s"] > 0
+    assert doc["fraction_of_counterpart"] == pytest.approx(
+        doc["collect_steps_per_s"] / doc["counterpart_random_steps_per_s"]
+    )
 
 
 def test_ppo_stage_adds_ppo_return_to_the_results(tmp_path, tiny_doc):
