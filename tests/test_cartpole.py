@@ -66,3 +66,14 @@ def test_batched_reward_and_termination_agree_with_env():
 def test_registered_with_gymnasium():
     env = gym.make("pldmm/CartPoleForce-v0", force=5.0)
     assert env.unwrapped.force_mag == 5.0
+
+
+def test_random_quality_without_a_policy_is_the_data_of_any_policy_at_epsilon_one():
+    policy = lambda o: np.zeros(len(o), int)  # noqa: E731
+    with_policy = collect_task(FAM, {"force": 7.0}, policy, 6, 1.0, seed=5)
+    without = collect_task(FAM, {"force": 7.0}, None, 6, 1.0, seed=5)
+    for name in ("obs", "action", "next_obs", "reward", "terminated", "truncated", "episode"):
+        np.testing.assert_array_equal(getattr(with_policy, name), getattr(without, name))
+    assert len(set(without.action.tolist())) == 2  # both actions: uniform, not the policy's 0
+    with pytest.raises(ValueError, match="needs a behavior policy"):
+        collect_task(FAM, {"force": 7.0}, None, 2, 0.2, seed=5)
