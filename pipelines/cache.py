@@ -27,9 +27,9 @@ STAGE_VERSIONS = {
     "train": 3,  # 2: fused Adam and foreach clipping; 3: oracle/onehot decode once (N = 1)
     "oracle": 1,
     "adapt": 2,  # 2: the oracle and onehot latents are one member
-    "evaluate": 1,
-    "ppo": 1,
-    "combo": 1,
+    "evaluate": 2,  # 2: summaries count non-finite episodes instead of averaging them in
+    "ppo": 2,  # 2: return summaries carry a non-finite count
+    "combo": 2,  # 2: as ppo
 }
 STAGES = tuple(STAGE_VERSIONS)
 KINDS = {

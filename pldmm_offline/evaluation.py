@@ -6,6 +6,8 @@ Python objects), while every model call is one batched tensor program over all e
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Literal
@@ -48,13 +50,25 @@ class EvaluateConfig:
 
 @dataclass(frozen=True)
 class Summary:
+    """Mean and std over the finite values, and how many were not finite.
+
+    An open-loop model rollout can diverge to inf/NaN in a few of the §5.3 episodes; one such
+    episode would make the mean NaN and hide the other 199, so it is counted instead
+    (``nonfinite``), and reported beside the statistics of the rest. All values non-finite
+    gives a NaN mean.
+    """
+
     mean: float
     std: float
+    nonfinite: int = 0
 
     @staticmethod
     def of(values: np.ndarray) -> Summary:
         v = np.asarray(values, dtype=np.float64)
-        return Summary(float(v.mean()), float(v.std()))
+        ok = np.isfinite(v)
+        if not ok.any():
+            return Summary(math.nan, math.nan, int(v.size))
+        return Summary(float(v[ok].mean()), float(v[ok].std()), int((~ok).sum()))
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -1,5 +1,8 @@
 """Planners on systems whose optimum is known, with the true dynamics as the 'model'."""
 
+import math
+
+import numpy as np
 import torch
 
 from pldmm_offline.adaptation import PersonalizedModel
@@ -92,3 +95,13 @@ def test_bf16_planning_copy_predicts_like_fp32_and_leaves_the_model_alone():
     torch.testing.assert_close(approx, exact, rtol=0.05, atol=0.05)
     assert model.decoder.net[0].weight.dtype == torch.float32
     assert pm.for_planning("fp32") is pm
+
+
+def test_summaries_count_diverged_episodes_instead_of_turning_nan():
+    from pldmm_offline.evaluation import Summary
+
+    s = Summary.of(np.array([1.0, np.nan, 3.0, np.inf]))
+    assert (s.mean, s.std, s.nonfinite) == (2.0, 1.0, 2)
+    assert Summary.of(np.array([4.0, 4.0])).to_dict() == {"mean": 4.0, "std": 0.0, "nonfinite": 0}
+    none = Summary.of(np.array([np.nan]))
+    assert math.isnan(none.mean) and none.nonfinite == 1
