@@ -90,8 +90,8 @@ def bench_collect(
     trajectories: Annotated[int, typer.Option(help="Parallel episodes collected.")] = 16,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
-    """ε-mixed collection throughput (behavior policy included) next to raw gymnasium stepping
-    with random actions, measured in the same run."""
+    """ε-mixed collection throughput (behavior policy included) next to random-action stepping
+    of the family's env and of the plain gymnasium env it derives from, in the same run."""
     result = {"setting": setting, **collection_benchmark(get_family(setting), trajectories)}
     print_json(result) if as_json else print_metrics(f"bench {result['setting']}", result)
 
