@@ -124,11 +124,19 @@ def lake_gc(
             "--grace", min=0, help="Leave temporary entries younger than this (seconds) alone."
         ),
     ] = GRACE_S,
+    units: Annotated[
+        bool,
+        typer.Option(
+            "--units",
+            help="Also remove the reusable units (_units/: evaluate's per-method episodes and "
+            "errors, which a later run that adds a method or repeats would reuse).",
+        ),
+    ] = False,
 ) -> None:
     """Remove temporary and orphaned folders left by killed runs (keeps resumable checkpoints).
     Safe while stages write: entries under a live writer lease, or younger than --grace, stay."""
     store = _open_lake(lake)
-    for p in store.collect_garbage(dry_run=dry_run, grace=grace):
+    for p in store.collect_garbage(dry_run=dry_run, grace=grace, units=units):
         where = p if isinstance(p, str) else str(p.relative_to(store.root))
         typer.echo(("would remove " if dry_run else "removed ") + where)
 

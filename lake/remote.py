@@ -328,9 +328,12 @@ class RemoteLake(Lake):
             return float("inf")
         return time.time() - max(mtimes)
 
-    def garbage(self, grace: float = GRACE_S) -> builtins.list[str | Path]:  # type: ignore[override]
+    def garbage(  # type: ignore[override]
+        self, grace: float = GRACE_S, units: bool = False
+    ) -> builtins.list[str | Path]:
         """Remote uploads that no manifest names (cut short, or replaced) once their lease has
-        expired and they are older than ``grace``; and the mirror's leftovers."""
+        expired and they are older than ``grace``; and the mirror's leftovers (with ``units``,
+        its shelved units too)."""
         out: builtins.list[str | Path] = []
         for k in KINDS:
             for info in self._ls(self._r(k)):
@@ -353,12 +356,12 @@ class RemoteLake(Lake):
                         and self._newest_age(sub.path) >= grace
                     ):
                         out.append(sub.path)
-        return out + super().garbage(grace)
+        return out + super().garbage(grace, units)
 
     def collect_garbage(  # type: ignore[override]
-        self, dry_run: bool = False, grace: float = GRACE_S
+        self, dry_run: bool = False, grace: float = GRACE_S, units: bool = False
     ) -> builtins.list[str | Path]:
-        found = self.garbage(grace)
+        found = self.garbage(grace, units)
         if not dry_run:
             for p in found:
                 if isinstance(p, str):

@@ -7,6 +7,8 @@ Layout under the root::
     <kind>/.tmp-<key>-<t>-<nonce>/  an artifact being written (never read)
     <kind>/.trash-<key>-<t>-<n>/    an artifact being replaced by ``--force``
     _work/<kind>/<key>/             resumable scratch state of an unfinished stage (lake.work)
+    _units/<kind>/<identity>/       finished units of work that outlive a commit, named by what
+                                    decides them (evaluate's per-method units; lake.work)
     _leases/<kind>/<key>.lock       the per-key writer lease (lake.lease)
 
 Commit protocol (docs/lake.md): the writer holds the key's lease; files are written into a
@@ -173,6 +175,7 @@ class Lake:
     def __init__(self, root: str | os.PathLike, create: bool = True) -> None:
         self.root = Path(root)
         self.leases: _Leases = LocalLeases(self.root)
+        self._unit_leases = LocalLeases(self.root / "_units")  # units stay on this machine
         self._verified: dict[tuple[str, str], tuple] = {}
         marker = self.root / MARKER
         if self.root.exists() and not self.root.is_dir():
@@ -216,6 +219,20 @@ class Lake:
         """The units and checkpoints of the unfinished ``kind/key`` (hold its lease)."""
         self._check(kind, key)
         return WorkArea(self.root / "_work" / kind / key)
+
+    def units(self, kind: str, identity: str) -> WorkArea:
+        """Finished units of work named by ``identity`` (a hash of everything that decides
+        them), kept after the artifact that used them is committed, so another key made from
+        the same pieces reuses them (evaluate: a run that adds a method or grows its repeats).
+        Writers hold :meth:`unit_lease`; ``pldmm lake gc --units`` removes them."""
+        self._check(kind, identity)
+        return WorkArea(self.root / "_units" / kind / identity)
+
+    def unit_lease(self, kind: str, identity: str, on_wait: Waiting = None):
+        """Context manager: hold the writer lease of the units ``kind/identity`` (a file lock
+        on this machine, also for a remote lake: its units live in the local cache)."""
+        self._check(kind, identity)
+        return self._unit_leases.hold(kind, identity, on_wait)
 
     def lease(self, kind: str, key: str, on_wait: Waiting = None):
         """Context manager: hold the writer lease of ``kind/key`` (waits for another holder)."""
@@ -485,13 +502,21 @@ class Lake:
         rest = name.removeprefix(TMP).removeprefix(TRASH)
         return rest.split("-", 1)[0]
 
-    def garbage(self, grace: float = GRACE_S) -> builtins.list[Path]:
+    def garbage(self, grace: float = GRACE_S, units: bool = False) -> builtins.list[Path]:
         """What killed runs left behind and no writer uses: temporary and trash folders older
         than ``grace`` seconds whose key no live lease holds, and the scratch state under
         ``_work/`` of keys that are committed (and not being redone). Scratch state of an
-        unfinished stage (a checkpoint to resume from) is kept."""
+        unfinished stage (a checkpoint to resume from) is kept. With ``units``, also every
+        folder of reusable units (``_units/``) that no writer holds: nothing is lost but time,
+        as each unit is redone when a stage needs it again."""
         out = []
         for kind in KINDS:
+            if units and (shelf := self.root / "_units" / kind).is_dir():
+                out += [
+                    p
+                    for p in sorted(shelf.iterdir())
+                    if not (_KEY.fullmatch(p.name) and self._unit_leases.is_held(kind, p.name))
+                ]
             folder = self.root / kind
             if folder.is_dir():
                 for p in sorted(folder.iterdir()):
@@ -525,10 +550,12 @@ class Lake:
                         )
         return out
 
-    def collect_garbage(self, dry_run: bool = False, grace: float = GRACE_S) -> builtins.list[Path]:
+    def collect_garbage(
+        self, dry_run: bool = False, grace: float = GRACE_S, units: bool = False
+    ) -> builtins.list[Path]:
         """Remove :meth:`garbage` (unless ``dry_run``); return what was (or would be) removed.
         Safe while stages write: a live lease or a young temporary entry is never touched."""
-        found = self.garbage(grace)
+        found = self.garbage(grace, units)
         if not dry_run:
             for p in found:
                 if p.is_dir():

@@ -41,6 +41,8 @@ class StageContext:
     keys: dict[str, StageKey]
     reporter: Reporter
     read: dict[str, str] = field(default_factory=dict)  # "kind/key" -> digest of what was read
+    forced: set[str] = field(default_factory=set)  # the stage being redone with --force, if any
+    renewed: set[str] = field(default_factory=set)  # unit shelves that --force emptied
 
     @property
     def family(self) -> TaskFamily:

@@ -10,14 +10,16 @@ atomic commit of :class:`lake.store.Lake`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import hashlib
 import json
 import resource
 import shutil
 import time
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any, NamedTuple, cast
@@ -27,6 +29,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
+from lake.durable import remove_tree
 from lake.store import SCHEMA_VERSION, ArtifactWriter, Lake
 from lake.tensors import load_pt
 from lake.transitions import read_task, write_any
@@ -59,7 +62,7 @@ from pldmm_offline.planning import (
 from pldmm_offline.refine import TaskTrajectories, diagnose, fit_probe, refine_adapted
 from pldmm_offline.training import TaskLabels, Trainer
 
-from .cache import OMRL_CODES, STAGES, plan
+from .cache import KEY_LENGTH, OMRL_CODES, STAGES, canonical_json, plan
 from .context import (
     StageContext,
     StageOutcome,
@@ -478,7 +481,9 @@ def plan_episodes(
     each (task, repeat) drawing with its own generator (``group_size`` episodes per group, see
     :class:`~pldmm_offline.planning.CEMPlanner`), so each repeat's returns are the ones it
     would give alone. The missing units run in batches of ``[evaluate] batch_units``, each
-    committed when it ends, so a kill loses at most one batch. ``online``:
+    committed when it ends, so a kill loses at most one batch. ``units`` is the method's own
+    shelf (:func:`method_units`), so the units of another run of the same model and planner
+    are used as they are. ``online``:
     the models adapt to the real transitions as the episodes go (CaDM); their units run one at
     a time, as the adaptation state is per batch. Returns the units per task."""
     cfg, fam = ctx.spec.evaluate, ctx.family
@@ -529,7 +534,7 @@ def plan_episodes(
 
 def prediction_units(
     ctx: StageContext,
-    units: WorkUnits,
+    units: Callable[[str], contextlib.AbstractContextManager[WorkUnits]],
     label: str,
     tasks: Sequence[TestTask],
     models: Sequence[Personalized],
@@ -538,10 +543,10 @@ def prediction_units(
 ) -> list[tuple[dict, dict[str, Path]]]:
     """§5.3 of every test task in ``tasks`` with ``models[j]`` (random actions, and the
     behavior policy's where ``behavior``): one unit per task and action source
-    (``{task_id}/{label}-errors-{source}``); the missing ones run as one batch
-    (:func:`~pldmm_offline.evaluation.prediction_errors`), each task with the seeds it has
-    alone. Returns per task its row fields and its stored error files (name in the artifact
-    -> unit file)."""
+    (``{task_id}/{label}-errors-{source}``, on the shelf ``units(source)`` holds); the missing
+    ones run as one batch (:func:`~pldmm_offline.evaluation.prediction_errors`), each task
+    with the seeds it has alone. Returns per task its row fields and its stored error files
+    (name in the artifact -> unit file)."""
     cfg, fam = ctx.spec.evaluate, ctx.family
     sources: dict[str, tuple[BehaviorPolicy | None, int]] = {"random": (None, 0)}
     if behavior is not None:
@@ -549,22 +554,23 @@ def prediction_units(
     out: list[tuple[dict, dict[str, Path]]] = [({}, {}) for _ in tasks]
     for actions, (policy, salt) in sources.items():
         names = [f"{t.task_id}/{label}-errors-{actions}" for t in tasks]
-        missing = [j for j, name in enumerate(names) if not units.has(name, ".npz")]
-        if missing:
-            errors = prediction_errors(
-                fam,
-                [tasks[j].params for j in missing],
-                [models[j] for j in missing],
-                cfg.prediction_repeats,
-                [seed_for(cfg.seed, tasks[j].position, salt) for j in missing],
-                cfg.max_episode_steps or None,
-                policy,
-            )
-            for j, pe in zip(missing, errors):
-                units.put_arrays(names[j], _errors_unit(pe, stats))
+        with units(actions) as shelf:
+            missing = [j for j, name in enumerate(names) if not shelf.has(name, ".npz")]
+            if missing:
+                errors = prediction_errors(
+                    fam,
+                    [tasks[j].params for j in missing],
+                    [models[j] for j in missing],
+                    cfg.prediction_repeats,
+                    [seed_for(cfg.seed, tasks[j].position, salt) for j in missing],
+                    cfg.max_episode_steps or None,
+                    policy,
+                )
+                for j, pe in zip(missing, errors):
+                    shelf.put_arrays(names[j], _errors_unit(pe, stats))
+            paths = [shelf.arrays(name, dict) for name in names]  # sealed above or before
         suffix = "" if actions == "random" else "_behavior"
-        for j, t in enumerate(tasks):
-            path = units.arrays(names[j], dict)  # sealed above or by an earlier run
+        for j, (t, path) in enumerate(zip(tasks, paths)):
             row, files = out[j]
             files[f"errors/{t.task_id}-{label}-{actions}.npz"] = path
             with np.load(path) as z:
@@ -575,11 +581,8 @@ def prediction_units(
 
 def evaluate_models(
     ctx: StageContext,
-    units: WorkUnits,
+    method: EvaluatedMethod,
     tasks: Sequence[TestTask],
-    label: str,
-    models: Sequence[Personalized],
-    mpc: bool,
     stats: dict[str, np.ndarray],
     behavior: BehaviorPolicy | None,
 ) -> tuple[list[dict], dict[str, Path], dict[str, dict]]:
@@ -590,22 +593,99 @@ def evaluate_models(
     The seeds depend on the task only, so two models evaluated on one task see the same
     episodes and the same random actions (a paired comparison); all tasks run as one batch."""
     cfg, fam = ctx.spec.evaluate, ctx.family
-    done = prediction_units(ctx, units, label, tasks, models, stats, behavior)
+    label, made_of, extra = method.label, method.made_of, method.settings
+    models = [method.models[t.task_id] for t in tasks]
+
+    def error_units(source: str) -> contextlib.AbstractContextManager[WorkUnits]:
+        return method_units(
+            ctx, "errors", (*made_of, *(["behavior"] * (source == "behavior"))), extra
+        )
+
+    done = prediction_units(ctx, error_units, label, tasks, models, stats, behavior)
     rows = [row for row, _ in done]
     files = {name: path for _, f in done for name, path in f.items()}
     speed: dict[str, dict] = {}
-    if mpc:
+    if method.mpc:
         planned = [pm.for_planning(cfg.planning_precision) for pm in models]
         rewards = [  # None: the model's own reward
             None if pm.learns_reward else fam.reward_fn_for(t.params)
             for pm, t in zip(models, tasks)
         ]
         online = isinstance(planned[0], OnlineAdaptive)
-        plans = plan_episodes(ctx, units, label, tasks, planned, rewards, online)
+        with method_units(ctx, "mpc", made_of, extra) as shelf:
+            plans = plan_episodes(ctx, shelf, label, tasks, planned, rewards, online)
         for t, row, task_units in zip(tasks, rows, plans):
             row |= _plan_fields("mpc", task_units)
             speed[f"{t.task_id}-{label}"] = _speed(task_units)
     return rows, files, speed
+
+
+class EvaluatedMethod(NamedTuple):
+    """A method that evaluate runs: its row label, personalized model per test task id, whether
+    it plans, the stages its models are made from and its own settings (what its units'
+    identity holds besides [evaluate]'s, :func:`method_units`)."""
+
+    label: str
+    models: dict[str, Personalized]
+    mpc: bool
+    made_of: tuple[str, ...]
+    settings: dict[str, Any]
+
+
+# The settings in evaluate's key that decide no single unit: how many repeats there are, which
+# methods run beside one, whether the ceiling runs, whether the behavior policy's errors are
+# wanted (that source's units name the behavior policy themselves), the batch size.
+_BESIDE_THE_UNITS = frozenset(
+    {"mpc_repeats", "ceiling", "compare_unrefined", "oracle", "baselines", "behavior_errors"}
+)
+_OTHER_PART = {  # what one part's units never read
+    "errors": frozenset(
+        {
+            "mpc_episodes",
+            "candidates",
+            "horizon",
+            "elites",
+            "iterations",
+            "init_std",
+            "smoothing",
+            "warm_start",
+            "planning_precision",
+        }
+    ),
+    "mpc": frozenset({"prediction_repeats"}),
+}
+
+
+@contextlib.contextmanager
+def method_units(
+    ctx: StageContext, part: str, made_of: Sequence[str], settings: dict[str, Any]
+) -> Iterator[WorkUnits]:
+    """The shelf of one method's ``part`` units ("errors": §5.3, "mpc": §5.4) in the lake
+    (:meth:`lake.store.Lake.units`), held under its lease while the caller fills it.
+
+    Its identity is what decides the numbers: evaluate's stage version, libraries and family;
+    [evaluate]'s settings but those of :data:`_BESIDE_THE_UNITS` and of the other part; the
+    method's ``settings``; and the manifest digests of the artifacts its models are made from
+    (``made_of``: a rebuilt model is another identity, even under its old key). So a run that
+    adds a method, grows ``mpc_repeats`` or changes only the planner (for the errors) reuses
+    every unit it shares with an earlier run; ``--force`` redoes them."""
+    k = ctx.keys["evaluate"]
+    drop = _BESIDE_THE_UNITS | _OTHER_PART[part]
+    identity = {
+        "part": part,
+        **{f: k.inputs[f] for f in ("stage_version", "schema_version", "libraries", "family")},
+        "config": {n: v for n, v in k.inputs["config"].items() if n not in drop},
+        "settings": settings,
+        "made_of": {s: ctx.upstream(s).digest for s in sorted(made_of)},
+    }
+    name = hashlib.sha256(canonical_json(identity).encode()).hexdigest()[:KEY_LENGTH]
+    with ctx.lake.unit_lease(k.kind, name, on_wait=ctx.reporter.log):
+        area = ctx.lake.units(k.kind, name)
+        if "evaluate" in ctx.forced and name not in ctx.renewed:  # --force: redo, not reuse
+            remove_tree(area.path)
+            area = ctx.lake.units(k.kind, name)
+            ctx.renewed.add(name)
+        yield WorkUnits(area)
 
 
 def training_statistics(ctx: StageContext) -> dict[str, np.ndarray]:
@@ -618,15 +698,16 @@ def training_statistics(ctx: StageContext) -> dict[str, np.ndarray]:
 def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
     """§5.3 and §5.4 of every method on every test task; every task's errors and every
     repeat's episodes are a unit of work in the lake, so a long run resumes where it was killed
-    (issue 11 item 8). Each method's missing units of all test tasks run as one batch (issue
-    17: one model call per step for all its episodes)."""
+    (issue 11 item 8), and each method's units are shelved by what decides them
+    (:func:`method_units`), so a later run that adds a method or repeats redoes none of them.
+    Each method's missing units of all test tasks run as one batch (issue 17: one model call
+    per step for all its episodes)."""
     fam, cfg = ctx.family, ctx.spec.evaluate
     models = load_personalized(ctx)
     # the encoder's latents on the same episodes: the refinement's gain as a paired measurement
     unrefined = load_personalized(ctx, refined=False) if ctx.spec.adapt.compare_unrefined else {}
     oracle = ctx.spec.oracle
     planning = cfg.mpc_episodes > 0  # 0: prediction error only
-    units = WorkUnits(ctx.lake.work(ctx.keys["evaluate"].kind, ctx.keys["evaluate"].key))
     stats = training_statistics(ctx)
     behavior = load_behavior(ctx)[0] if cfg.behavior_errors else None
     baselines = ctx.spec.baselines
@@ -634,36 +715,43 @@ def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
         TestTask(i, t["task_id"], t["params"]) for i, t in enumerate(dataset_tasks(ctx, "test"))
     ]
     entries = {t["task_id"]: t for t in dataset_tasks(ctx, "test")}
-    # (label, the method's personalized model per task id, whether it plans)
-    methods: list[tuple[str, dict[str, Personalized], bool]] = [("pldmm", models, planning)]
-    if unrefined:
-        methods.append(("unrefined", unrefined, planning))
+    methods = [EvaluatedMethod("pldmm", models, planning, ("adapt",), {})]
+    if unrefined:  # the same model and tasks: its units are told apart by their label
+        methods.append(EvaluatedMethod("unrefined", unrefined, planning, ("adapt",), {}))
     if oracle is not None:  # the oracle's "adaptation": z from the task's true parameters
-        methods.append(("oracle", adapt_tasks(ctx, "oracle")[1], planning and oracle.mpc))
+        oracles = adapt_tasks(ctx, "oracle")[1]  # from the test tasks (collect) and adapt's seed
+        own = {"oracle": oracle.to_dict(), "adapt_seed": ctx.spec.adapt.seed}
+        made_of = ("oracle", "collect")
+        methods.append(EvaluatedMethod("oracle", oracles, planning and oracle.mpc, made_of, own))
     if baselines is not None:  # the same seeds: the same episodes, actions, planner
+        own = {k: v for k, v in baselines.to_dict().items() if k != "methods"}
         for c in ctx.spec.baseline_codes():
-            methods.append((c, load_personalized(ctx, f"adapt:{c}"), planning and baselines.mpc))
+            pms = load_personalized(ctx, f"adapt:{c}")
+            methods.append(
+                EvaluatedMethod(c, pms, planning and baselines.mpc, (f"adapt:{c}",), own)
+            )
     fields: dict[str, list[dict]] = {}
     files: dict[str, Path] = {}
     speed: dict[str, Any] = {}
     steps = len(methods) + (planning and cfg.ceiling)
     with ctx.reporter.bar(f"evaluate: {len(tasks)} test tasks x {steps} models", steps) as bar:
-        for label, pms, mpc in methods:
-            fields[label], more, more_speed = evaluate_models(
-                ctx, units, tasks, label, [pms[t.task_id] for t in tasks], mpc, stats, behavior
+        for method in methods:
+            fields[method.label], more, more_speed = evaluate_models(
+                ctx, method, tasks, stats, behavior
             )
             files |= more
             speed |= more_speed
             bar.advance()
         if planning and cfg.ceiling:  # the same planner on the true dynamics
-            done = plan_episodes(
-                ctx,
-                units,
-                "ceiling",
-                tasks,
-                [KnownDynamics.of(fam, t.params) for t in tasks],
-                [fam.reward_fn_for(t.params) for t in tasks],
-            )
+            with method_units(ctx, "mpc", ("collect",), {}) as shelf:  # collect: the tasks
+                done = plan_episodes(
+                    ctx,
+                    shelf,
+                    "ceiling",
+                    tasks,
+                    [KnownDynamics.of(fam, t.params) for t in tasks],
+                    [fam.reward_fn_for(t.params) for t in tasks],
+                )
             fields["ceiling"] = [_plan_fields("ceiling", d) for d in done]
             speed |= {f"{t.task_id}-ceiling": _speed(d) for t, d in zip(tasks, done)}
             bar.advance()
@@ -753,7 +841,12 @@ def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcom
         if ctx.lake.exists(k.kind, k.key) and not force:
             return StageOutcome(stage, k.key, True, time.perf_counter() - t0)
         with ctx.lake.commit(k.kind, k.key, k.inputs, replace=force, upstream=upstream) as w:
-            stage_function(stage)(ctx, w)
+            if force:  # a stage that reuses shelved units redoes them (method_units)
+                ctx.forced.add(stage)
+            try:
+                stage_function(stage)(ctx, w)
+            finally:
+                ctx.forced.discard(stage)
             w.timing = {  # what `pldmm sweep plan` learns its cost estimates from
                 "seconds": round(time.perf_counter() - t0, 3),
                 "cpu_seconds": round(time.process_time() - cpu0, 3),

@@ -85,28 +85,25 @@ def test_evaluate_resumes_per_task_and_repeat_with_the_ceiling(tiny_run, tiny_do
     k = plan(spec)["evaluate"]
     with pytest.raises(KeyboardInterrupt):  # killed after PLDMM's batch, before the ceiling's
         run_stage(make_context(fresh, spec, StopAfter(after=1)), "evaluate")
-    work = fresh.root / "_work" / k.kind / k.key
+    shelves = fresh.root / "_units" / k.kind  # each method's units, by what decides them
     tasks = [f"test-0{i}" for i in range(5)]
-    assert sorted(p.name for p in work.iterdir()) == tasks
     for tid in tasks:  # every test task's units of the first batch, none of the ceiling's
-        units = (work / tid).iterdir()
+        units = shelves.glob(f"*/{tid}/*")
         assert sorted(p.name for p in units if p.suffix != ".seal") == [
             "pldmm-errors-random.npz",
             "pldmm-mpc-r0.json",
             "pldmm-mpc-r1.json",
         ]
     # a finished unit is used as it is: mark one repeat and find the mark in the results
-    unit = work / "test-00" / "pldmm-mpc-r1.json"
-    marked = json.loads(unit.read_text()) | {"returns": [123.0, 123.0]}
-    unit.write_text(json.dumps(marked))
-    seal = unit.with_name(unit.name + ".seal")  # units are sealed by their hash (lake.work):
-    seal.write_text(json.dumps(file_entry(unit)))  # reseal, or the mark counts as damage
+    _mark(_unit(shelves, "test-00/pldmm-mpc-r1.json"))
     # units lost to the kill are redone alone, and give what they gave in the whole batch
     for lost in ("test-01/pldmm-mpc-r1.json", "test-03/pldmm-errors-random.npz"):
-        (work / lost).unlink()
-        (work / f"{lost}.seal").unlink()
+        unit = _unit(shelves, lost)
+        unit.unlink()
+        unit.with_name(unit.name + ".seal").unlink()
     run_stage(make_context(fresh, spec, StopAfter(after=None)), "evaluate")
-    assert not work.exists()
+    assert not (fresh.root / "_work" / k.kind / k.key).exists()
+    assert _unit(shelves, "test-04/ceiling-mpc-r1.json").is_file()  # kept for the next run
     rows = json.loads(fresh.get(k.kind, k.key).file("results.json").read_text())
     assert rows[0]["mpc_returns"][1] == [123.0, 123.0]
     assert rows[1]["mpc_returns"] == batched[1]["mpc_returns"]  # random shooting: exactly
@@ -119,6 +116,56 @@ def test_evaluate_resumes_per_task_and_repeat_with_the_ceiling(tiny_run, tiny_do
         assert np.array(r["ceiling_returns"]).shape == (2, 2)
     speed = fresh.get(k.kind, k.key).metrics["planning_speed"]
     assert speed["test-00-ceiling"]["actions"] > 0
+
+
+def _unit(shelves, name):
+    """The one shelved unit file ``name`` (``task/unit``) under ``shelves``."""
+    (path,) = shelves.glob(f"*/{name}")
+    return path
+
+
+def _mark(unit, returns=(123.0, 123.0)):
+    """Overwrite an MPC unit's returns (resealed: units are sealed by their hash, lake.work)."""
+    unit.write_text(json.dumps(json.loads(unit.read_text()) | {"returns": list(returns)}))
+    unit.with_name(unit.name + ".seal").write_text(json.dumps(file_entry(unit)))
+
+
+def test_a_run_that_adds_a_method_or_repeats_reuses_the_shelved_units(
+    tiny_run, tiny_doc, tmp_path
+):
+    lake, spec, _ = tiny_run
+    first = json.loads(_evaluate_artifact(lake, spec).file("results.json").read_text())
+    fresh = Lake(tmp_path / "lake")
+    for stage in ("behavior", "collect", "train", "adapt", "evaluate"):
+        k = plan(spec)[stage]
+        shutil.copytree(lake.get(k.kind, k.key).path, fresh.root / k.kind / k.key)
+    shutil.copytree(lake.root / "_units", fresh.root / "_units")  # what the first run shelved
+    shelves = fresh.root / "_units" / plan(spec)["evaluate"].kind
+    _mark(_unit(shelves, "test-02/pldmm-mpc-r1.json"))
+    # one more repeat, the ceiling and the oracle: a new evaluate key, PLDMM's units reused
+    tiny_doc["evaluate"] |= {"mpc_repeats": 3, "ceiling": True}
+    tiny_doc["oracle"] = {"mpc": True}
+    grown = spec_from_dict(tiny_doc)
+    k = plan(grown)["evaluate"]
+    assert k.key != plan(spec)["evaluate"].key
+    run = make_context(fresh, grown, Reporter(enabled=False))
+    run_stage(run, "oracle")
+    run_stage(run, "evaluate")
+    rows = json.loads(fresh.get(k.kind, k.key).file("results.json").read_text())
+    assert rows[2]["mpc_returns"][1] == [123.0, 123.0]  # the marked unit, not recomputed
+    for row, old in zip(rows, first):
+        assert len(row["mpc_returns"]) == 3 and row["mpc_returns"][0] == old["mpc_returns"][0]
+        assert row["prediction_error"] == old["prediction_error"]
+        assert set(row["oracle"]) >= {"mpc_return", "prediction_error"}
+        assert len(row["ceiling_returns"]) == 3
+    # --force redoes the units instead of reusing them: the mark is gone
+    run_stage(make_context(fresh, grown, Reporter(enabled=False)), "evaluate", force=True)
+    rows = json.loads(fresh.get(k.kind, k.key).file("results.json").read_text())
+    assert rows[2]["mpc_returns"][1] == first[2]["mpc_returns"][1]
+    # gc keeps the shelves unless asked: they are reusable, not garbage
+    assert not [p for p in fresh.garbage(grace=0) if "_units" in p.parts]
+    removed = fresh.collect_garbage(grace=0, units=True)
+    assert {p.parent for p in removed} == {shelves} and not any(shelves.iterdir())
 
 
 def test_ceiling_and_behavior_errors_are_checked_when_the_pipeline_loads(tiny_doc):
@@ -201,8 +248,8 @@ def test_mpc_batches_commit_as_they_end_and_batch_units_is_no_part_of_the_key(
     with pytest.raises(KeyboardInterrupt):  # killed as the first MPC batch is committed
         run_stage(make_context(fresh, small, KillAtLog("MPC batch 1/")), "evaluate")
     k = plan(spec)["evaluate"]
-    work = fresh.root / "_work" / k.kind / k.key
-    mpc = sorted(str(p.relative_to(work)) for p in work.glob("*/pldmm-mpc-r*.json"))
+    shelves = fresh.root / "_units" / k.kind
+    mpc = sorted(str(p.relative_to(p.parents[1])) for p in shelves.glob("*/*/pldmm-mpc-r*.json"))
     # 5 tasks x 2 repeats in batches of 3, repeat-major: the first batch is repeat 0 of tasks 0-2
     assert mpc == [f"test-0{j}/pldmm-mpc-r0.json" for j in range(3)]
     tiny_doc["evaluate"]["batch_units"] = 1  # the rest one unit at a time
