@@ -57,7 +57,7 @@ from pldmm_offline.omrl.merpo import MerPOConfig
 from pldmm_offline.planning import CEMConfig
 from pldmm_offline.ppo import PPOConfig
 from pldmm_offline.presets import setting_preset
-from pldmm_offline.ranges import NONNEGATIVE, Range, check_ranges
+from pldmm_offline.ranges import NONNEGATIVE, Range, RangedConfig
 from pldmm_offline.training import TrainConfig
 
 from .errors import PipelineError
@@ -73,7 +73,7 @@ SECTIONS: dict[str, type] = {
 
 
 @dataclass(frozen=True)
-class OracleConfig:
+class OracleConfig(RangedConfig):
     """The oracle baseline (the floor of task inference): the pipeline's decoder, trained with
     the true task parameters as z (normalized) in place of the encoder's latent, under the same
     [model] and [train] settings; ``evaluate`` reports it next to PLDMM on the same episodes."""
@@ -85,15 +85,9 @@ class OracleConfig:
         "steps": NONNEGATIVE,
     }
 
-    def __post_init__(self) -> None:
-        check_ranges(self)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
 
 @dataclass(frozen=True)
-class BaselinesConfig:
+class BaselinesConfig(RangedConfig):
     """Methods reported next to PLDMM (the paper's §5.2 baselines, or PLDMM's own variants of
     §5.6): each registered code trains on the pipeline's data in its own stage
     (``train:CODE``, sharing collect and behavior), adapts to every test task
@@ -111,15 +105,12 @@ class BaselinesConfig:
     }
 
     def __post_init__(self) -> None:
-        check_ranges(self)
+        super().__post_init__()
         bad = [m for m in self.methods if not isinstance(m, str)]
         if bad:
             raise ValueError(f"methods must be method codes (strings), got {bad}")
         if len(set(self.methods)) != len(self.methods):
             raise ValueError(f"methods are listed twice: {self.methods}")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 OPTIONAL_SECTIONS: dict[str, type] = {

@@ -19,7 +19,7 @@ from __future__ import annotations
 import copy
 import weakref
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, Protocol
 
 import gymnasium as gym
@@ -30,11 +30,11 @@ from .data import Transitions
 from .families import TaskFamily
 from .families.base import RewardFn
 from .model import MetaModel
-from .ranges import NONNEGATIVE, POSITIVE, Range, check_ranges
+from .ranges import NONNEGATIVE, POSITIVE, Range, RangedConfig
 
 
 @dataclass(frozen=True)
-class AdaptConfig:
+class AdaptConfig(RangedConfig):
     """Adaptation settings (Algorithm 2). K is the number of test trajectories collected."""
 
     member: Literal["mean", "sample"] = "mean"  # how the personalized env combines members
@@ -59,12 +59,9 @@ class AdaptConfig:
     }
 
     def __post_init__(self) -> None:
-        check_ranges(self)
+        super().__post_init__()
         if self.refine_holdout == 1:  # nothing would be left to refine on
             raise ValueError("refine_holdout must be below 1")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class Personalized(Protocol):

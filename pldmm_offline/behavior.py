@@ -21,7 +21,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, check_ranges, check_values
+from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig, check_values
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"dqn": DQN, "ppo": PPO, "sac": SAC}
 
@@ -77,7 +77,7 @@ def default_hyperparams(algo: str, family: str) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
-class BehaviorConfig:
+class BehaviorConfig(RangedConfig):
     """How the behavior policy is trained (B.1.5).
 
     ``algo = "auto"`` and ``hyperparams`` are resolved when a pipeline is read: the algorithm
@@ -108,9 +108,6 @@ class BehaviorConfig:
         "target_return": Range(),  # any finite return
         "check_every": COUNT,
     }
-
-    def __post_init__(self) -> None:
-        check_ranges(self)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -396,6 +396,7 @@ def combo_benchmark(
     cfg = COMBOConfig(seed=seed, rollout_every=10**9, rollout_batch=rollout_batch)
     combo = _untrained_combo(obs_dim, action_dim, model_cfg, cfg, 5000, device=device)
     synchronize(device)
+
     def rollout() -> None:
         combo.rollout()
         synchronize(device)

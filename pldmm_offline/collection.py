@@ -12,8 +12,8 @@ come from generators derived from it.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
-from typing import Any, ClassVar, Literal
+from dataclasses import dataclass, replace
+from typing import ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -22,13 +22,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 from .behavior import BehaviorConfig, train_behavior
 from .data import EpisodeBuilder, Transitions
 from .families import Params, TaskFamily
-from .ranges import COUNT, NONNEGATIVE, Range, check_ranges
+from .ranges import COUNT, NONNEGATIVE, Range, RangedConfig
 
 QUALITIES: dict[str, float] = {"pure": 0.0, "eps20": 0.2, "eps40": 0.4, "random": 1.0}
 
 
 @dataclass(frozen=True)
-class CollectConfig:
+class CollectConfig(RangedConfig):
     """What the collect stage gathers (B.1.5)."""
 
     quality: str = "eps20"  # pure | eps20 | eps40 | random
@@ -46,12 +46,6 @@ class CollectConfig:
         "test_trajectories": COUNT,
         "seed": NONNEGATIVE,
     }
-
-    def __post_init__(self) -> None:
-        check_ranges(self)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def epsilon_of(quality: str) -> float:

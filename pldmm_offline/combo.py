@@ -45,7 +45,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -60,11 +60,11 @@ from .evaluation import Policy
 from .families.base import RewardFn, TerminationFn
 from .model import mlp
 from .numerics import check_losses, check_parameters
-from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, check_ranges
+from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
 
 
 @dataclass(frozen=True)
-class COMBOConfig:
+class COMBOConfig(RangedConfig):
     """COMBO's knobs; defaults from Yu et al. (2021), HalfCheetah."""
 
     steps: int = 100_000  # gradient steps
@@ -116,12 +116,6 @@ class COMBOConfig:
         "eval_episodes": COUNT,
         "seed": NONNEGATIVE,
     }
-
-    def __post_init__(self) -> None:
-        check_ranges(self)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class Batch(NamedTuple):

@@ -18,11 +18,11 @@ import torch
 from .adaptation import Personalized
 from .families import Params, TaskFamily
 from .planning import EpisodeModels
-from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, check_ranges
+from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
 
 
 @dataclass(frozen=True)
-class EvaluateConfig:
+class EvaluateConfig(RangedConfig):
     """Budgets of the two protocols; defaults are the paper's (§5.3, §5.4).
 
     The planner settings default to 0, "the planner's own default" (PerSim's settings, see
@@ -65,9 +65,6 @@ class EvaluateConfig:
         "max_episode_steps": NONNEGATIVE,
         "seed": NONNEGATIVE,
     }
-
-    def __post_init__(self) -> None:
-        check_ranges(self)
 
     def to_dict(self) -> dict[str, Any]:
         """The fields that decide the results (what keys hash): all but ``batch_units``."""

@@ -14,19 +14,19 @@ Design choices the paper leaves open, stated once here:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from typing import Any, ClassVar, Literal, NamedTuple
+from dataclasses import dataclass
+from typing import ClassVar, Literal, NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .ranges import COUNT, NONNEGATIVE, Range, check_ranges
+from .ranges import COUNT, NONNEGATIVE, Range, RangedConfig
 
 
 @dataclass(frozen=True)
-class MetaModelConfig:
+class MetaModelConfig(RangedConfig):
     """Architecture and loss weights; defaults are the paper's CartPole column of Table 7."""
 
     latent_dim: int = 20  # size of Z; Table 7 (64 for HalfCheetah/SlimHumanoid)
@@ -64,15 +64,12 @@ class MetaModelConfig:
     }
 
     def __post_init__(self) -> None:
-        check_ranges(self)
+        super().__post_init__()
         if self.encoder_width % self.encoder_heads:
             raise ValueError(
                 f"encoder_width ({self.encoder_width}) must be a multiple of encoder_heads "
                 f"({self.encoder_heads})"
             )
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class Normalizer(nn.Module):

@@ -7,7 +7,7 @@ env is used for evaluation, with the reward protocol of §5.4.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
@@ -28,12 +28,12 @@ from .baselines.ensemble import member_rows, stack_mlps
 from .evaluation import Policy
 from .families import Params, TaskFamily
 from .families.base import RewardFn
-from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, check_ranges
+from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
 from .vec_env import PersonalizedVecEnv
 
 
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(RangedConfig):
     """PPO in the model. The paper trains "400 epochs" without defining one; we count
     environment steps in the model (``timesteps``). The paper-budget pipeline files read an
     epoch as one PPO iteration, one rollout of ``num_envs * n_steps`` = 2048 model steps (SB3's
@@ -73,12 +73,6 @@ class PPOConfig:
         "repeats": COUNT,
         "seed": NONNEGATIVE,
     }
-
-    def __post_init__(self) -> None:
-        check_ranges(self)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class _Curve(BaseCallback):

@@ -1,18 +1,18 @@
 """Declared ranges of config fields, checked when a config is built.
 
-Every config dataclass of a pipeline table declares, next to its fields, the range of each
-numeric one in a ``RANGES`` class attribute and calls :func:`check_ranges` from
-``__post_init__``; a value outside its range (or a NaN or infinite float) raises
-:class:`ValueError` naming the field, so a pipeline file or a ``--set`` option never starts
-work with a count of 0, a negative learning rate or a fraction above 1.
+Every config dataclass of a pipeline table derives from :class:`RangedConfig` and declares,
+next to its fields, the range of each numeric one in a ``RANGES`` class attribute; building it
+checks them (:func:`check_ranges`), and a value outside its range (or a NaN or infinite float)
+raises :class:`ValueError` naming the field, so a pipeline file or a ``--set`` option never
+starts work with a count of 0, a negative learning rate or a fraction above 1.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
-from typing import Any
+from dataclasses import asdict, dataclass, fields
+from typing import Any, ClassVar, cast
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,20 @@ COUNT = Range(1)  # a number of things or steps: at least one
 NONNEGATIVE = Range(0)  # a count where 0 means "none" or "the default"; a seed
 POSITIVE = Range(0, low_open=True)  # rates, learning rates, clips, thresholds
 FRACTION = Range(0, 1)  # shares, discounts, smoothing factors
+
+
+class RangedConfig:
+    """The base of a pipeline table's config dataclass: its ``RANGES`` are checked when it is
+    built, and :meth:`to_dict` is what the stage keys hash (every field, unless a config says
+    otherwise). A subclass with more checks calls ``super().__post_init__()`` first."""
+
+    RANGES: ClassVar[dict[str, Range]] = {}
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(cast(Any, self))
 
 
 def check_ranges(cfg: Any) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
@@ -24,14 +24,14 @@ from torch import nn
 from .data import DataError, Transitions
 from .model import Batch, MetaModel, MetaModelConfig
 from .numerics import check_losses, check_parameters
-from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, check_ranges
+from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
 
 if TYPE_CHECKING:
     from .inference import TaskInference
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(RangedConfig):
     """Optimization settings; defaults from Table 7."""
 
     steps: int = 200_000  # gradient steps; Table 7
@@ -57,15 +57,12 @@ class TrainConfig:
     }
 
     def __post_init__(self) -> None:
-        check_ranges(self)
+        super().__post_init__()
         if self.batch_size % self.transitions_per_trajectory:
             raise ValueError(
                 f"batch_size ({self.batch_size}) must be a multiple of "
                 f"transitions_per_trajectory ({self.transitions_per_trajectory})"
             )
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 TaskInfo = Literal["none", "task_index", "task_params"]

@@ -40,7 +40,7 @@ online buffer (the data are offline here).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -51,7 +51,7 @@ from torch import nn
 
 from ..data import Transitions
 from ..device import device_of, generator_on
-from ..ranges import COUNT, NONNEGATIVE, Range, check_ranges
+from ..ranges import COUNT, NONNEGATIVE, Range, RangedConfig
 from .ensemble import (
     EnsembleMLP,
     EnsemblePersonalized,
@@ -68,7 +68,7 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class CaDMConfig:
+class CaDMConfig(RangedConfig):
     r"""CaDM's architecture and loss (defaults: ``run_cadm_pets.py`` of younggyoseo/CaDM and the
     PLDMM paper's §5.2; the Vanilla and PE-TS presets live in :mod:`pldmm_offline.presets`).
 
@@ -112,7 +112,7 @@ class CaDMConfig:
     }
 
     def __post_init__(self) -> None:
-        check_ranges(self)
+        super().__post_init__()
         if self.particles % self.networks:
             raise ValueError(
                 f"particles must be a multiple of networks, got {self.particles} and "
@@ -120,9 +120,6 @@ class CaDMConfig:
             )
         if len(self.weight_decays) != self.hidden_depth + 1:
             raise ValueError(f"weight_decays needs {self.hidden_depth + 1} entries, one a layer")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class CaDMBatch(NamedTuple):

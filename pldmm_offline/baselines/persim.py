@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -48,7 +48,7 @@ from torch import nn
 
 from ..data import Transitions
 from ..device import device_of
-from ..ranges import COUNT, NONNEGATIVE, Range, check_ranges
+from ..ranges import COUNT, NONNEGATIVE, Range, RangedConfig
 from .ensemble import (
     EnsembleLinear,
     EnsembleMLP,
@@ -66,7 +66,7 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class PerSimConfig:
+class PerSimConfig(RangedConfig):
     r"""PerSim's model and training (defaults: its CartPole settings in ``run.py`` and README,
     which are also MountainCar's but for rank 3; its HalfCheetah settings, rank 15, state layers
     4 × 512, action layers 2 × 512, batch 1024, are not chosen per setting yet).
@@ -96,12 +96,6 @@ class PerSimConfig:
         "fold_in_ridge": NONNEGATIVE,
         "agents": NONNEGATIVE,  # 0 until the data regime sets it
     }
-
-    def __post_init__(self) -> None:
-        check_ranges(self)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class PerSimBatch(NamedTuple):

@@ -48,7 +48,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -59,11 +59,11 @@ from ..combo import Batch
 from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
-from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, check_ranges
+from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
 
 
 @dataclass(frozen=True)
-class FOCALConfig:
+class FOCALConfig(RangedConfig):
     """FOCAL's knobs (module docstring: the two losses; choices marked there)."""
 
     latent_dim: int = 20  # FOCAL's default config: latent_size 20
@@ -109,12 +109,6 @@ class FOCALConfig:
         "eval_episodes": COUNT,
         "seed": NONNEGATIVE,
     }
-
-    def __post_init__(self) -> None:
-        check_ranges(self)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def _transition(b: Batch) -> torch.Tensor:

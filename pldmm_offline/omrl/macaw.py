@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -48,13 +48,13 @@ from ..combo import Batch
 from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
-from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, check_ranges
+from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
 
 Params = dict[str, torch.Tensor]
 
 
 @dataclass(frozen=True)
-class MACAWConfig:
+class MACAWConfig(RangedConfig):
     """MACAW's knobs (module docstring: the losses; choices marked there)."""
 
     steps: int = 10_000  # outer (meta) gradient steps
@@ -88,12 +88,6 @@ class MACAWConfig:
         "eval_episodes": COUNT,
         "seed": NONNEGATIVE,
     }
-
-    def __post_init__(self) -> None:
-        check_ranges(self)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class Policy(nn.Module):

@@ -92,7 +92,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -104,11 +104,11 @@ from ..combo import Actor, Batch, COMBOConfig, TwinQ, conservative_lse
 from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
-from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, check_ranges
+from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
 
 
 @dataclass(frozen=True)
-class MerPOConfig:
+class MerPOConfig(RangedConfig):
     """MerPO's knobs (module docstring: the losses; choices marked there)."""
 
     # 1. the meta-model
@@ -188,14 +188,11 @@ class MerPOConfig:
     }
 
     def __post_init__(self) -> None:
-        check_ranges(self)
+        super().__post_init__()
         if self.rollout_batch > self.model_buffer:
             raise ValueError(
                 f"rollout_batch {self.rollout_batch} exceeds model_buffer {self.model_buffer}"
             )
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
     def networks(self) -> COMBOConfig:
         """The sizes of COMBO's networks that RAC's actors and critics reuse."""
