@@ -21,6 +21,12 @@ Choices the paper leaves open, made here:
 * **Seeds.** A cell's mean is the mean over seeds (train seeds) of each run's mean; its spread
   is the standard deviation across seeds when there are two or more, else the run's own spread
   over episodes (the paper's ± is over repeats; we say how many seeds stand behind a cell).
+* **One value per seed.** Several evaluate artifacts can hold the same seed's number for a
+  cell: a run grown with more repeats, or rerun to add the oracle or a baseline (a new key
+  that reuses the shelved units, ``pipelines.stages.method_units``), or run with another
+  planner. A cell takes one of them per seed: the one with the most episodes behind it
+  (column ``episodes``), then the newest (``created``), never their mean as if they were
+  seeds.
 * **Verdict.** *within* when |ours − paper| ≤ the paper's ± (or equal, where it prints ± 0),
   else *better* or *worse* by the metric's direction (lower error, higher return).
 """
@@ -46,7 +52,7 @@ from .metrics import artifact_readings, setting_of
 
 COLUMNS = (
     "setting", "data", "method", "variant", "task_id", "dynamic_index", "param", "in_range",
-    "metric", "mean", "std", "seed", "key",
+    "metric", "mean", "std", "seed", "key", "episodes", "created",
 )  # fmt: skip
 DEFAULT_L, DEFAULT_BETA = 5, 0.4  # Table 7, every setting
 ERROR_TABLES = {s: 9 + i for i, s in enumerate(paper.SETTINGS)}  # Tables 9-15
@@ -190,6 +196,8 @@ def gather(lake: Lake, keys: set[str] | None = None) -> list[dict]:
             for stage, art in run.policies.items()
         }
         readings = _paper_readings(run)
+        created = run.evaluate.manifest.get("created")
+        predicted = run.evaluate.manifest["inputs"].get("config", {}).get("prediction_repeats")
         for r in run.evaluate.metrics["results"]:
             base = {
                 "setting": run.setting,
@@ -201,7 +209,13 @@ def gather(lake: Lake, keys: set[str] | None = None) -> list[dict]:
                 "in_range": bool(r["in_range"]),
                 "seed": run.seed,
                 "key": run.evaluate.key,
+                "created": created,
             }
+
+            def add(method: str, metric: str, s: dict, n: int | None, base: dict = base) -> None:
+                rows.append({**base, "method": method, "metric": metric, "mean": s.get("mean"),
+                             "std": s.get("std"), "episodes": n})  # fmt: skip
+
             models = {run.method: r}
             if isinstance(r.get("oracle"), dict):
                 models["oracle"] = r["oracle"]
@@ -209,21 +223,27 @@ def gather(lake: Lake, keys: set[str] | None = None) -> list[dict]:
                 models[code] = fields
             for method, fields in models.items():
                 for metric, s in _summaries(fields).items():
-                    rows.append({**base, "method": method, "metric": metric,
-                                 "mean": s.get("mean"), "std": s.get("std")})  # fmt: skip
+                    n = _count(fields.get("mpc_returns")) if metric == "return" else predicted
+                    add(method, metric, s, n)
             if isinstance(r.get("ceiling_return"), dict):
-                s = r["ceiling_return"]
-                rows.append({**base, "method": "ceiling", "metric": "return",
-                             "mean": s.get("mean"), "std": s.get("std")})  # fmt: skip
+                add("ceiling", "return", r["ceiling_return"], _count(r.get("ceiling_returns")))
             for method, s in readings.get(r["task_id"], {}).items():
-                rows.append({**base, "method": method, "metric": "prediction_error_reading",
-                             "mean": s.get("mean"), "std": s.get("std")})  # fmt: skip
+                add(method, "prediction_error_reading", s, predicted)
             for stage, by_task in policy_rows.items():
-                p = by_task.get(r["task_id"], {}).get(f"{stage}_return")
-                if isinstance(p, dict):
-                    rows.append({**base, "method": f"{run.method}_{stage}", "metric": "return",
-                                 "mean": p.get("mean"), "std": p.get("std")})  # fmt: skip
+                row = by_task.get(r["task_id"], {})
+                if isinstance(p := row.get(f"{stage}_return"), dict):
+                    add(f"{run.method}_{stage}", "return", p, _count(row.get(f"{stage}_returns")))
     return rows
+
+
+def _count(returns) -> int | None:
+    """How many episodes a (nested) list of returns holds; None if it is not one."""
+    if isinstance(returns, (int, float)):
+        return 1
+    if not isinstance(returns, list):
+        return None
+    counts = [_count(x) for x in returns]
+    return sum(c for c in counts if c is not None)
 
 
 # ----- aggregation over seeds -------------------------------------------------------------
@@ -238,12 +258,23 @@ def _finite(x) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(x)
 
 
+def _weight(r: dict) -> tuple:
+    """Which of a seed's values a cell takes (module doc): most episodes, then the newest."""
+    return (r.get("episodes") or 0, r.get("created") or "", r.get("key") or "")
+
+
 def aggregate(rows: list[dict]) -> dict[tuple, Value]:
-    """(setting, data, method, variant, dynamic_index or task_id, metric) -> Value over seeds."""
-    groups: dict[tuple, list[dict]] = defaultdict(list)
+    """(setting, data, method, variant, dynamic_index or task_id, metric) -> Value over seeds,
+    one value per seed (:func:`_weight`)."""
+    per_seed: dict[tuple, dict] = {}
     for r in rows:
         where = r["dynamic_index"] if r["dynamic_index"] is not None else r["task_id"]
         key = (r["setting"], r["data"], r["method"], r["variant"], where, r["metric"])
+        held = per_seed.get((key, r["seed"]))
+        if held is None or _weight(r) > _weight(held):
+            per_seed[(key, r["seed"])] = r
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for (key, _), r in per_seed.items():
         groups[key].append(r)
     out = {}
     for key, rs in groups.items():

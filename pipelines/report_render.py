@@ -341,7 +341,8 @@ def _html(rep: Report) -> str:
 
 def _parquet(rows: list[dict], path: Path) -> None:
     types = {"dynamic_index": pa.int64(), "param": pa.float64(), "in_range": pa.bool_(),
-             "mean": pa.float64(), "std": pa.float64(), "seed": pa.int64()}  # fmt: skip
+             "mean": pa.float64(), "std": pa.float64(), "seed": pa.int64(),
+             "episodes": pa.int64()}  # fmt: skip
     schema = pa.schema([(c, types.get(c, pa.string())) for c in rp.COLUMNS])
     cols = {c: [r.get(c) for r in rows] for c in rp.COLUMNS}
     for c in ("mean", "std"):

@@ -152,3 +152,31 @@ def test_the_page_renders_in_a_real_browser(report_dir, tmp_path):
                          timeout=120).stdout  # fmt: skip
     assert "<title>PLDMM reproduction report</title>" in dom
     assert "Table 10: Prediction error: cartpole_force" in dom and "<td" in dom
+
+
+def test_a_cell_takes_one_value_per_seed_the_run_with_the_most_episodes(report_dir, tmp_path):
+    from conftest import TINY
+
+    from pipelines.cache import plan
+    from pipelines.report import aggregate
+    from pipelines.stages import make_context, run_stage
+
+    lake, _ = report_dir
+    shutil.copytree(lake.root, tmp_path / "lake")  # the module's lake stays as it is
+    grown_lake = Lake(tmp_path / "lake")
+    doc = copy.deepcopy(TINY)
+    doc["oracle"] = {"mpc": False}
+    doc["evaluate"]["mpc_repeats"] += 1  # the same run grown by a repeat: a second artifact
+    grown = spec_from_dict(doc)
+    run_stage(make_context(grown_lake, grown, Reporter(enabled=False)), "evaluate")
+    k = plan(grown)["evaluate"]
+    results = grown_lake.get(k.kind, k.key).metrics["results"]
+    rows = gather(grown_lake)
+    assert len({r["key"] for r in rows}) == 2  # both artifacts are in the long form
+    cells = aggregate(rows)
+    for i, r in enumerate(results, start=1):
+        v = cells[("cartpole_force", "eps20", "pldmm", "", i, "return")]
+        assert v.seeds == 1  # the same seed twice is one seed, not two
+        assert v.mean == pytest.approx(r["mpc_return"]["mean"])  # the grown run's
+    (n,) = {r["episodes"] for r in rows if r["key"] == k.key and r["metric"] == "return"}
+    assert n == doc["evaluate"]["mpc_repeats"] * doc["evaluate"]["mpc_episodes"]
