@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Annotated, Any
 
 import torch
 import typer
 
 from lake.bench import storage_benchmark
+from lake.remote import open_lake
 from pipelines.errors import PipelineError
 from pldmm_offline.bench import (
     behavior_benchmark,
@@ -28,7 +30,7 @@ from pldmm_offline.model import MetaModelConfig
 from pldmm_offline.planning import CEMConfig
 from pldmm_offline.presets import setting_preset
 
-from .common import bench_app, guarded, print_json, print_metrics
+from .common import DEFAULT_LAKE, LakeOpt, bench_app, guarded, print_json, print_metrics
 
 
 def _continuous_shapes(setting: str, what: str) -> tuple[int, int]:
@@ -343,26 +345,44 @@ def bench_plan(
         int, typer.Option(help="Real episodes per test task planned with the true dynamics.")
     ] = 0,
     set_: Annotated[
-        list[str] | None, typer.Option("--set", help="Override evaluate.k=v (repeatable).")
+        list[str] | None,
+        typer.Option("--set", help="Override evaluate.k=v (with --pipeline: any k=v; repeatable)."),
     ] = None,
+    pipeline: Annotated[
+        Path | None,
+        typer.Option(
+            "--pipeline",
+            help="Plan with this pipeline's trained model (its first test task's, from --lake) "
+            "instead of an untrained one; its family replaces --setting.",
+        ),
+    ] = None,
+    lake: LakeOpt = DEFAULT_LAKE,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """The cost of one planned action under SETTING's paper planner (PerSim's, from its preset),
     in CPU seconds (one thread's work, so a loaded machine does not inflate it): on the paper's
-    model (untrained, K members) and, where the family has them, on the true dynamics (the
-    ceiling); with --ceiling-episodes, the ceiling's returns on every test task."""
+    model (untrained, K members; or a pipeline's trained one) with and without the rollouts'
+    compaction (finished candidates dropped; ``compaction_speedup``, measured side by side)
+    and, where the family has them, on the true dynamics (the ceiling); with
+    --ceiling-episodes, the ceiling's returns on every test task."""
     import time
 
     import torch
 
-    from pipelines.spec import spec_from_dict
-    from pipelines.stages import planner_for
+    from pipelines.context import dataset_tasks, load_personalized
+    from pipelines.progress import Reporter
+    from pipelines.spec import load_spec, spec_from_dict
+    from pipelines.stages import make_context, planner_for
     from pldmm_offline.adaptation import PersonalizedModel
     from pldmm_offline.evaluation import episode_returns
     from pldmm_offline.model import MetaModel
     from pldmm_offline.planning import KnownDynamics
 
-    spec = spec_from_dict({"pipeline": {"family": setting, "preset": setting}}, set_ or [])
+    if pipeline is not None:
+        spec = load_spec(pipeline, set_ or [])
+        setting = spec.family
+    else:
+        spec = spec_from_dict({"pipeline": {"family": setting, "preset": setting}}, set_ or [])
     fam, cfg = get_family(setting), spec.evaluate
     env = fam.env(fam.nominal)
     space: Any = env.action_space  # Discrete or Box, told apart without importing gymnasium
@@ -370,20 +390,32 @@ def bench_plan(
     env.close()
     discrete = hasattr(space, "n")  # a Discrete space
     adim = int(space.n) if discrete else int(space.shape[0])
-    model = MetaModel(len(obs), adim, discrete, spec.model).eval()
     k = spec.collect.test_trajectories
-    pm = PersonalizedModel(model, torch.randn(k, spec.model.latent_dim), torch.zeros(k, len(obs)))
+    task = fam.nominal
+    pm: Any
+    if pipeline is not None:  # the trained model of the first test task, in its own task
+        ctx = make_context(open_lake(lake, create=False), spec, Reporter(enabled=False))
+        first = dataset_tasks(ctx, "test")[0]
+        pm, task = load_personalized(ctx)[first["task_id"]], first["params"]
+    else:
+        model = MetaModel(len(obs), adim, discrete, spec.model).eval()
+        pm = PersonalizedModel(
+            model, torch.randn(k, spec.model.latent_dim), torch.zeros(k, len(obs))
+        )
     batch = torch.as_tensor(obs).expand(episodes, -1).clone()
-    result: dict = {"setting": setting, "episodes": episodes, "members": k}
+    result: dict = {"setting": setting, "episodes": episodes, "members": pm.num_members}
     result |= {f: getattr(cfg, f) for f in ("candidates", "horizon", "elites", "iterations")}
-    learned = None if fam.varies == "reward" else fam.reward_fn  # None: the model's own reward
-    dynamics: dict[str, tuple[Any, Any]] = {
-        "model": (pm.for_planning(cfg.planning_precision), learned)
+    learned = None if fam.varies == "reward" else fam.reward_fn_for(task)  # None: the model's
+    planned = pm.for_planning(cfg.planning_precision)
+    dynamics: dict[str, tuple[Any, Any, bool]] = {
+        "model": (planned, learned, True),
+        "model_uncompacted": (planned, learned, False),
     }
     if fam.true_step is not None:
-        dynamics["ceiling"] = (KnownDynamics.of(fam, fam.nominal), fam.reward_fn_for(fam.nominal))
-    for name, (dyn, reward) in dynamics.items():
+        dynamics["ceiling"] = (KnownDynamics.of(fam, task), fam.reward_fn_for(task), True)
+    for name, (dyn, reward, compact) in dynamics.items():
         planner = planner_for(cfg, fam, dyn, reward, 0)
+        planner.compact = compact
         planner.act(batch)  # warm-up
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(calls):
@@ -391,6 +423,9 @@ def bench_plan(
         cpu = (time.process_time() - c0) / (calls * episodes)
         result[f"{name}_cpu_s_per_action"] = cpu
         result[f"{name}_wall_s_per_action"] = (time.perf_counter() - t0) / (calls * episodes)
+    result["compaction_speedup"] = (
+        result["model_uncompacted_cpu_s_per_action"] / result["model_cpu_s_per_action"]
+    )
     for i, task in enumerate(fam.test_tasks if ceiling_episodes and fam.true_step else ()):
         truth = KnownDynamics.of(fam, task)
         planner = planner_for(cfg, fam, truth, fam.reward_fn_for(task), i)

@@ -38,11 +38,13 @@ STAGE_VERSIONS = {
     "train": 4,
     "oracle": 1,
     "adapt": 3,  # 2: the oracle and onehot latents are one member; 3: refinement, diagnostic
-    "evaluate": 6,  # 2: non-finite episodes counted; 3: PerSim's planners (warm start,
+    "evaluate": 7,  # 2: non-finite episodes counted; 3: PerSim's planners (warm start,
     # planning bonus, -inf for non-finite), per-repeat seeds, stored per-step errors, ceiling;
     # 4: rows carry the unrefined latents' results ([adapt] compare_unrefined); 5: the
     # latents' share of the decoder's first layer computed once (float rounding differs);
-    # 6: every test task's episodes in one batch, rolled out in blocks of rows (float rounding)
+    # 6: every test task's episodes in one batch, rolled out in blocks of rows (float rounding);
+    # 7: finished candidates dropped from the rollouts (float rounding of smaller batches), and
+    # a member's predictions after its termination never count, even when not finite
     # 2: return summaries carry a non-finite count; 3: `repeats` PPO runs per task; 4: model
     # divergence truncates the episode (was: a terminal with reward 0) and is counted; 5: as
     # evaluate 5; 6: every run's evaluation episodes as one batch (stacked policies: a

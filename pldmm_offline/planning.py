@@ -137,6 +137,7 @@ def rollout_returns(
     bonus: PlanningBonus | None = None,
     episodes: torch.Tensor | None = None,
     rows_per_block: int = ROWS_PER_BLOCK,
+    compact: bool = True,
 ) -> torch.Tensor:
     """Member-averaged scores of candidate sequences; non-finite scores become −inf.
 
@@ -147,7 +148,9 @@ def rollout_returns(
     replace ``reward_fn``; ``episodes`` (E,) are the rows of ``obs``'s episodes in it, default
     0..E-1). The (E, C) grid is rolled out in blocks of about
     ``rows_per_block`` model rows (:data:`ROWS_PER_BLOCK`) on the CPU, unless the model must be
-    stepped whole (:func:`_splittable`); on another device the grid is one block.
+    stepped whole (:func:`_splittable`); on another device the grid is one block. ``compact``:
+    single-episode blocks drop the candidates whose members have all terminated
+    (:func:`_block_returns`; never for a model that must be stepped whole).
     """
     e, c = actions.shape[:2]
     rows = (
@@ -165,7 +168,13 @@ def rollout_returns(
         if isinstance(model, EpisodeModels) and len(grid) > 1:
             dyn, reward = model.select(rows[eps])
         score[eps, cands] = _block_returns(
-            dyn, reward, termination_fn, obs[eps], actions[eps, cands], bonus
+            dyn,
+            reward,
+            termination_fn,
+            obs[eps],
+            actions[eps, cands],
+            bonus,
+            compact and _splittable(model),
         )
     return torch.where(torch.isfinite(score), score, -torch.inf)
 
@@ -177,9 +186,20 @@ def _block_returns(
     obs: torch.Tensor,
     actions: torch.Tensor,
     bonus: PlanningBonus | None,
+    compact: bool = True,
 ) -> torch.Tensor:
     """:func:`rollout_returns` of one block: states (E, C, K, S), so a per-episode model
-    (:meth:`EpisodeModels.select`) finds each episode on the leading axis; scores (E, C)."""
+    (:meth:`EpisodeModels.select`) finds each episode on the leading axis; scores (E, C).
+
+    A member's rollout adds nothing once it has terminated, whatever the model predicts after
+    (a diverged state past the end is not the candidate's fault). With ``compact``, a block of
+    one episode steps only the candidates that still have a live member: once all K members
+    of a candidate have terminated it is dropped from the batch, as its score can no longer
+    change (CartPole's random candidates: about 43 % of the candidate-steps of a 50-step
+    horizon are alive under the true dynamics). Not with a ``bonus``, which reads every
+    predicted state to the horizon, nor for several episodes in a block, whose candidates
+    must stay a rectangle for the per-episode models. The scores are the uncompacted ones up
+    to the float rounding of a smaller batch."""
     e, c, h = actions.shape[:3]
     k = model.num_members
     extra = actions.shape[3:]
@@ -187,19 +207,29 @@ def _block_returns(
     alive = torch.ones(e, c, k, dtype=torch.bool, device=obs.device)
     total = torch.zeros(e, c, k, device=obs.device)
     states = [state] if bonus is not None else None
+    compact = compact and e == 1 and bonus is None
+    live: Any = slice(None)  # the candidates stepped: all, or (compact) an index tensor
     for t in range(h):
-        a = actions[:, :, t, None].expand(e, c, k, *extra)  # (E, C, K[, A])
-        nxt = model.members_step(state, a)  # (E, C, K, S)
+        a = actions[:, live, t, None].expand(*state.shape[:3], *extra)  # (E, C', K[, A])
+        nxt = model.members_step(state, a)  # (E, C', K, S)
         flat = (state.flatten(0, 2), a.flatten(0, 2), nxt.flatten(0, 2))
         if reward_fn is None:  # the model's own reward, member by member (§5.1.2)
             r = model.members_reward(state, a)
         else:
-            r = reward_fn(*flat).reshape(e, c, k)
-        total += r * alive
-        alive &= ~termination_fn(*flat).reshape(e, c, k)
+            r = reward_fn(*flat).reshape(state.shape[:3])
+        now = alive[:, live]
+        total[:, live] += torch.where(now, r, 0.0)
+        alive[:, live] = now & ~termination_fn(*flat).reshape(state.shape[:3])
         state = nxt
         if states is not None:
             states.append(state)
+        elif compact and t + 1 < h:
+            keep = alive[0, live].any(dim=-1)  # (C',): a member still running
+            if not bool(keep.all()):
+                index = torch.arange(c, device=obs.device) if isinstance(live, slice) else live
+                live, state = index[keep], state[:, keep]
+                if live.numel() == 0:
+                    break
     if states is not None and bonus is not None:
         traj = torch.stack(states, dim=3)  # (E, C, K, h + 1, S)
         total += bonus(traj.flatten(0, 2)).reshape(e, c, k)
@@ -345,6 +375,7 @@ class _Planner:
     ) -> None:
         self.model, self.reward_fn, self.termination_fn = model, reward_fn, termination_fn
         self.bonus = bonus
+        self.compact = True  # drop finished candidates from the rollouts (_block_returns)
         gens = [generator] if isinstance(generator, torch.Generator) else list(generator)
         if not gens or (len(gens) > 1 and group_size < 1):
             raise ValueError("several generators need a positive group_size")
@@ -390,7 +421,14 @@ class _Planner:
 
     def _score(self, obs: torch.Tensor, actions: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         returns = rollout_returns(
-            self.model, self.reward_fn, self.termination_fn, obs, actions, self.bonus, rows
+            self.model,
+            self.reward_fn,
+            self.termination_fn,
+            obs,
+            actions,
+            self.bonus,
+            rows,
+            compact=self.compact,
         )
         bad = torch.isneginf(returns)
         for k, part in self._groups(rows):

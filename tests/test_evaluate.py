@@ -256,3 +256,28 @@ def test_mpc_batches_commit_as_they_end_and_batch_units_is_no_part_of_the_key(
     run_stage(make_context(fresh, spec_from_dict(tiny_doc), Reporter(enabled=False)), "evaluate")
     rows = json.loads(fresh.get(k.kind, k.key).file("results.json").read_text())
     assert [r["mpc_returns"] for r in rows] == [r["mpc_returns"] for r in whole]
+
+
+def test_bench_plan_times_a_pipelines_trained_model_with_and_without_compaction(
+    tiny_run, tiny_doc, tmp_path
+):
+    from typer.testing import CliRunner
+
+    from cli.app import app
+
+    lake, _, _ = tiny_run
+    toml = "".join(  # the tiny pipeline as a file (its values are TOML as JSON writes them)
+        f"[{section}]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in table.items())
+        for section, table in tiny_doc.items()
+    )
+    (tmp_path / "tiny.toml").write_text(toml)
+    args = ["bench", "plan", "--pipeline", str(tmp_path / "tiny.toml"), "--lake", str(lake.root)]
+    r = CliRunner().invoke(app, [*args, "--episodes", "2", "--calls", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["setting"] == "cartpole_force" and doc["candidates"] == 8
+    assert doc["members"] == tiny_doc["collect"]["test_trajectories"]  # the adapted model's K
+    assert doc["model_cpu_s_per_action"] > 0 and doc["model_uncompacted_cpu_s_per_action"] > 0
+    assert doc["compaction_speedup"] > 0
+    empty = CliRunner().invoke(app, [*args[:4], "--lake", str(tmp_path / "none"), "--json"])
+    assert empty.exit_code == 2 and "error:" in empty.stderr  # no lake there: one line

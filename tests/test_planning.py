@@ -390,3 +390,53 @@ def test_latent_precompute_leaves_predictions_and_plans_unchanged():
     torch.testing.assert_close(plans[0], plans[1], rtol=1e-5, atol=1e-5)
     pm.z.add_(1.0)  # new latents in place: the cached share is recomputed, not reused
     torch.testing.assert_close(pm.members_step(obs, act), Unshared(pm).members_step(obs, act))
+
+
+class CountingRows:
+    """The true dynamics of a task, counting the model rows each call steps."""
+
+    def __init__(self, known):
+        self.known, self.num_members, self.rows = known, known.num_members, 0
+
+    def members_step(self, obs, action):
+        self.rows += obs.shape[:-1].numel()
+        return self.known.members_step(obs, action)
+
+
+def test_compaction_drops_finished_candidates_and_keeps_every_score():
+    from pldmm_offline.families import get_family
+    from pldmm_offline.planning import KnownDynamics, rollout_returns
+
+    fam = get_family("cartpole_force")
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.tensor([[0.5, 0.3, 0.05, -0.2]])
+    actions = torch.randint(0, 2, (1, 1000, 50), generator=gen)  # random shooting's candidates
+    counted = {}
+    scores = {}
+    for compact in (False, True):
+        model = CountingRows(KnownDynamics.of(fam, {"force": 10.0}))
+        scores[compact] = rollout_returns(
+            model, fam.reward_fn, fam.termination_fn, obs, actions, compact=compact
+        )
+        counted[compact] = model.rows
+    assert torch.equal(scores[True], scores[False])  # row-wise dynamics: bit for bit
+    assert scores[False].min() < 50 and scores[False].max() == 50  # some fall, some survive
+    assert counted[False] == 1000 * 50
+    assert counted[True] < 0.6 * counted[False]  # the fallen candidates were not stepped on
+    # K = 3 members, each driven by its own latent (a random walk that drifts with z): members
+    # of one candidate fall at different steps, and the scores are still the same
+    pm = PersonalizedModel(DriftModel(), torch.tensor([[-1.0], [0.0], [1.0]]), obs)
+    on, off = (
+        rollout_returns(pm, fam.reward_fn, fam.termination_fn, obs, actions, compact=c)
+        for c in (True, False)
+    )
+    assert torch.equal(on, off)
+    assert len(set(on.flatten().tolist())) > 10  # member-averaged scores of many kinds
+
+
+class DriftModel:
+    """A stand-in MetaModel: each push moves x and theta by ±0.02, plus 0.01·z of drift."""
+
+    def next_obs(self, z, obs, action):
+        push = (2 * action - 1).to(obs.dtype)[..., None]
+        return obs + 0.02 * push * torch.tensor([5.0, 0.0, 1.0, 0.0]) + 0.01 * z
