@@ -19,8 +19,10 @@ Choices the paper leaves open, made here:
   paper's tables is PLDMM with Table 7's settings (L = 5, β = 0.4); runs with other L, β or
   encoders feed Tables 3–4 and Fig. 4c only.
 * **Seeds.** A cell's mean is the mean over seeds (train seeds) of each run's mean; its spread
-  is the standard deviation across seeds when there are two or more, else the run's own spread
-  over episodes (the paper's ± is over repeats; we say how many seeds stand behind a cell).
+  is the standard deviation across seeds when there are two or more, else the run's own
+  spread: of a return, the standard deviation of its repeats' means (the paper's ± is over
+  repeats), or, for a run of one repeat, of that repeat's episodes (never the 0 of one value);
+  of an error, over its episodes. We say how many seeds stand behind a cell.
 * **One value per seed.** Several evaluate artifacts can hold the same seed's number for a
   cell: a run grown with more repeats, or rerun to add the oracle or a baseline (a new key
   that reuses the shelved units, ``pipelines.stages.method_units``), or run with another
@@ -211,11 +213,7 @@ def gather(lake: Lake, keys: set[str] | None = None) -> list[dict]:
                 "key": run.evaluate.key,
                 "created": created,
             }
-
-            def add(method: str, metric: str, s: dict, n: int | None, base: dict = base) -> None:
-                rows.append({**base, "method": method, "metric": metric, "mean": s.get("mean"),
-                             "std": s.get("std"), "episodes": n})  # fmt: skip
-
+            errors = predicted  # §5.3's episodes behind every error row
             models = {run.method: r}
             if isinstance(r.get("oracle"), dict):
                 models["oracle"] = r["oracle"]
@@ -223,17 +221,46 @@ def gather(lake: Lake, keys: set[str] | None = None) -> list[dict]:
                 models[code] = fields
             for method, fields in models.items():
                 for metric, s in _summaries(fields).items():
-                    n = _count(fields.get("mpc_returns")) if metric == "return" else predicted
-                    add(method, metric, s, n)
+                    returns = fields.get("mpc_returns", []) if metric == "return" else None
+                    rows.append(_row(base, method, metric, s, returns, errors))
             if isinstance(r.get("ceiling_return"), dict):
-                add("ceiling", "return", r["ceiling_return"], _count(r.get("ceiling_returns")))
+                s, returns = r["ceiling_return"], r.get("ceiling_returns", [])
+                rows.append(_row(base, "ceiling", "return", s, returns, errors))
             for method, s in readings.get(r["task_id"], {}).items():
-                add(method, "prediction_error_reading", s, predicted)
+                rows.append(_row(base, method, "prediction_error_reading", s, None, errors))
             for stage, by_task in policy_rows.items():
                 row = by_task.get(r["task_id"], {})
                 if isinstance(p := row.get(f"{stage}_return"), dict):
-                    add(f"{run.method}_{stage}", "return", p, _count(row.get(f"{stage}_returns")))
+                    returns = row.get(f"{stage}_returns", [])
+                    rows.append(_row(base, f"{run.method}_{stage}", "return", p, returns, errors))
     return rows
+
+
+def _row(base: dict, method: str, metric: str, summary: dict, returns, errors: int | None) -> dict:
+    """One long-form row: ``returns`` (repeats, episodes) for a return, None for an error
+    (then ``errors`` episodes stand behind it)."""
+    return {
+        **base,
+        "method": method,
+        "metric": metric,
+        "mean": summary.get("mean"),
+        "std": _spread(summary, returns),
+        "episodes": errors if returns is None else _count(returns),
+    }
+
+
+def _spread(summary: dict, returns) -> float | None:
+    """A run's own spread (module doc): the summary's std over repeats, or, where the returns
+    (repeats, episodes) hold one repeat, the std over its episodes."""
+    if (
+        isinstance(returns, list)
+        and len(returns) == 1
+        and isinstance(returns[0], list)
+        and len(returns[0]) > 1
+        and all(_finite(x) for x in returns[0])
+    ):
+        return statistics.pstdev(returns[0])
+    return summary.get("std")
 
 
 def _count(returns) -> int | None:

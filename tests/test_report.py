@@ -180,3 +180,28 @@ def test_a_cell_takes_one_value_per_seed_the_run_with_the_most_episodes(report_d
         assert v.mean == pytest.approx(r["mpc_return"]["mean"])  # the grown run's
     (n,) = {r["episodes"] for r in rows if r["key"] == k.key and r["metric"] == "return"}
     assert n == doc["evaluate"]["mpc_repeats"] * doc["evaluate"]["mpc_episodes"]
+
+
+def test_a_run_of_one_repeat_reports_the_spread_of_its_episodes_not_zero(report_dir, tmp_path):
+    from conftest import TINY
+
+    from pipelines.cache import plan
+    from pipelines.stages import make_context, run_stage
+
+    lake, _ = report_dir
+    shutil.copytree(lake.root, tmp_path / "lake")
+    one = Lake(tmp_path / "lake")
+    doc = copy.deepcopy(TINY)
+    doc["oracle"] = {"mpc": False}
+    doc["evaluate"]["mpc_repeats"] = 1
+    spec = spec_from_dict(doc)
+    run_stage(make_context(one, spec, Reporter(enabled=False)), "evaluate")
+    k = plan(spec)["evaluate"]
+    results = {r["task_id"]: r for r in one.get(k.kind, k.key).metrics["results"]}
+    rows = [r for r in gather(one) if r["key"] == k.key and r["metric"] == "return"]
+    assert rows
+    for r in rows:
+        (episodes,) = results[r["task_id"]]["mpc_returns"]  # one repeat of 2 episodes
+        assert results[r["task_id"]]["mpc_return"]["std"] == 0  # one repeat's mean: no spread
+        assert r["std"] == pytest.approx(np.std(episodes))  # the report: its episodes' spread
+    assert any(r["std"] > 0 for r in rows)  # and the episodes did differ
