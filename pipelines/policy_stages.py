@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from collections.abc import Callable
 from typing import Any
 
@@ -13,6 +14,7 @@ import numpy as np
 import torch
 
 from lake.store import ArtifactWriter
+from lake.tensors import load_pt
 from pldmm_offline.adaptation import Personalized
 from pldmm_offline.combo import COMBO, actors_act, train_combos
 from pldmm_offline.combo import Batch as ComboBatch
@@ -21,7 +23,7 @@ from pldmm_offline.device import to_cpu
 from pldmm_offline.evaluation import Policy, Run, Summary, episode_returns, runs_returns, stateless
 from pldmm_offline.families import TaskFamily
 from pldmm_offline.omrl import methods
-from pldmm_offline.ppo import policies_act, train_ppo_in_model
+from pldmm_offline.ppo import policies_act, ppo_in_model, train_ppo_in_model
 
 from .context import StageContext, dataset_tasks, load_personalized, load_split, seed_for
 from .errors import PipelineError
@@ -44,17 +46,30 @@ def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
     assert cfg is not None  # the stage runs only with a [ppo] table (plan)
     models = load_personalized(ctx)
     tasks = dataset_tasks(ctx, "test")
+    work = ctx.lake.work(ctx.keys["ppo"].kind, ctx.keys["ppo"].key)
     agents, runs, curves = [], [], []  # per (task, repeat), task-major
     episodes = cfg.eval_episodes * cfg.eval_repeats
     for i, t in enumerate(tasks):
         tid, params = t["task_id"], t["params"]
         for r in range(cfg.repeats):
             run_cfg = dataclasses.replace(cfg, seed=seed_for(cfg.seed, i, 1, r))
-            name = tid if cfg.repeats == 1 else f"{tid} run {r + 1}/{cfg.repeats}"
-            with ctx.reporter.bar(f"ppo: {name} in the model", cfg.timesteps) as bar:
-                agent, curve = train_ppo_in_model(models[tid], fam, params, run_cfg, bar.update)
             suffix = "" if r == 0 else f"-run{r}"
-            torch.save(to_cpu(agent.policy.state_dict()), w.file(f"ppo-{tid}{suffix}.pt"))
+            unit = f"{tid}{suffix}"  # one unit per trained run: a kill loses at most one run
+            if (done := work.unit(unit)) is None:
+                name = tid if cfg.repeats == 1 else f"{tid} run {r + 1}/{cfg.repeats}"
+                with ctx.reporter.bar(f"ppo: {name} in the model", cfg.timesteps) as bar:
+                    agent, curve = train_ppo_in_model(models[tid], fam, params, run_cfg, bar.update)
+                with work.write_unit(unit) as tmp:
+                    torch.save(to_cpu(agent.policy.state_dict()), tmp / "policy.pt")
+                    (tmp / "curve.json").write_text(json.dumps(curve))
+            else:  # trained by a run that was killed later: its weights, in a fresh agent
+                agent, _ = ppo_in_model(models[tid], fam, params, run_cfg)
+                agent.policy.load_state_dict(load_pt(done / "policy.pt", map_location=ctx.device))
+                curve = json.loads((done / "curve.json").read_text())
+                ctx.reporter.log(f"ppo: {unit} trained by an earlier run, reused")
+            sealed = work.unit(unit)  # the weights as trained, byte for byte
+            assert sealed is not None  # written above or by the earlier run
+            shutil.copyfile(sealed / "policy.pt", w.file(f"ppo-{tid}{suffix}.pt"))
             agents.append(agent)
             runs.append(Run(params, episodes, seed_for(cfg.seed, i, 2, r)))
             curves.append(curve)

@@ -122,6 +122,22 @@ def train_ppo_in_model(
     given, replaces both (a user's own objective). The model's rollouts and SB3's networks
     run on the model's device (SB3 warns that PPO's small MLP gains little from a GPU; the
     model env does)."""
+    agent, env = ppo_in_model(personalized, family, task, cfg, reward_fn)
+    curve = _Curve(env, cfg, progress)
+    agent.learn(total_timesteps=cfg.timesteps, callback=curve)
+    return agent, curve.rows
+
+
+def ppo_in_model(
+    personalized: Personalized,
+    family: TaskFamily,
+    task: Params,
+    cfg: PPOConfig,
+    reward_fn: RewardFn | None = None,
+) -> tuple[PPO, PersonalizedVecEnv]:
+    """The untrained PPO agent of :func:`train_ppo_in_model` and its model env (a trained run's
+    weights load into it: ``agent.policy.load_state_dict``, which is how a resumed stage gets
+    back the runs it had finished)."""
     real = family.env(task)
     if reward_fn is None and personalized.learns_reward:
         reward_fn = personalized.reward_fn()
@@ -149,9 +165,7 @@ def train_ppo_in_model(
         device=env.device,
         verbose=0,
     )
-    curve = _Curve(env, cfg, progress)
-    agent.learn(total_timesteps=cfg.timesteps, callback=curve)
-    return agent, curve.rows
+    return agent, env
 
 
 def policy_act(agent: PPO) -> Callable[[torch.Tensor], torch.Tensor]:

@@ -130,9 +130,7 @@ def _mark(unit, returns=(123.0, 123.0)):
     unit.with_name(unit.name + ".seal").write_text(json.dumps(file_entry(unit)))
 
 
-def test_a_run_that_adds_a_method_or_repeats_reuses_the_shelved_units(
-    tiny_run, tiny_doc, tmp_path
-):
+def test_a_run_that_adds_a_method_or_repeats_reuses_the_shelved_units(tiny_run, tiny_doc, tmp_path):
     lake, spec, _ = tiny_run
     first = json.loads(_evaluate_artifact(lake, spec).file("results.json").read_text())
     fresh = Lake(tmp_path / "lake")

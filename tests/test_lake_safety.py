@@ -380,7 +380,6 @@ def test_verify_of_one_damaged_artifact_lists_its_problems(lake_copy):
     assert r.exit_code == 1 and "results.json" in r.stdout
 
 
-
 def test_verify_checks_that_kind_and_key_match_the_folder(lake_copy):
     lake, result = lake_copy
     src = lake.get("evals", result.stages["evaluate"].key).path

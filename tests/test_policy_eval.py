@@ -225,3 +225,60 @@ def test_bench_ppo_and_omrl_report_steps_per_cpu_second():
         assert json.loads(r.stdout)["steps_per_cpu_s"] > 0
     r = runner.invoke(app, [*args, "--method", "merpo-not-yet"])
     assert r.exit_code == 2 and "--method" in r.stderr
+
+
+def test_a_killed_ppo_stage_resumes_at_the_first_untrained_run(tmp_path, tiny_doc):
+    import contextlib
+    import shutil
+
+    from pipelines.cache import plan
+    from pipelines.progress import Bar
+    from pipelines.stages import make_context, run_stage
+
+    tiny_doc["tasks"] = {"test": [{"force": 7.0}, {"force": 13.0}]}
+    tiny_doc["ppo"] = {"timesteps": 64, "num_envs": 2, "n_steps": 32, "batch_size": 32,
+                       "n_epochs": 1, "eval_episodes": 2, "repeats": 2}  # fmt: skip
+    spec = spec_from_dict(tiny_doc)
+    whole = Lake(tmp_path / "whole")
+    result = run_pipeline(spec, whole, reporter=Reporter(False))
+    k = plan(spec)["ppo"]
+    fresh = Lake(tmp_path / "fresh")
+    for stage in ("behavior", "collect", "train", "adapt"):
+        up = plan(spec)[stage]
+        shutil.copytree(whole.get(up.kind, up.key).path, fresh.root / up.kind / up.key)
+
+    class Killed(Reporter):  # killed in the middle of the third run's training
+        runs = 0
+
+        @contextlib.contextmanager
+        def bar(self, description, total):
+            Killed.runs += 1
+            third = Killed.runs == 3
+
+            class _Bar(Bar):
+                def update(self, completed):
+                    if third:
+                        raise KeyboardInterrupt
+
+            yield _Bar()
+
+    with pytest.raises(KeyboardInterrupt):
+        run_stage(make_context(fresh, spec, Killed(enabled=False)), "ppo")
+    work = fresh.root / "_work" / k.kind / k.key
+    assert sorted(p.name for p in work.iterdir() if not p.name.startswith(".")) == [
+        "test-00",
+        "test-00-run1",
+    ]  # the two finished runs, sealed
+    log: list[str] = []
+
+    class Logged(Reporter):
+        def log(self, message):
+            log.append(message)
+
+    run_stage(make_context(fresh, spec, Logged(enabled=False)), "ppo")
+    assert sum("trained by an earlier run" in m for m in log) == 2  # not trained again
+    done, again = whole.get(k.kind, k.key), fresh.get(k.kind, k.key)
+    assert again.file("results.json").read_text() == done.file("results.json").read_text()
+    for name in ("ppo-test-00.pt", "ppo-test-00-run1.pt", "ppo-test-01-run1.pt"):
+        assert again.file(name).read_bytes() == done.file(name).read_bytes()
+    assert result.stages["ppo"].key == k.key and not work.exists()
