@@ -7,7 +7,7 @@ import dataclasses
 import json
 import shutil
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -22,7 +22,7 @@ from pldmm_offline.data import Transitions
 from pldmm_offline.device import to_cpu
 from pldmm_offline.evaluation import Policy, Run, Summary, episode_returns, runs_returns, stateless
 from pldmm_offline.families import TaskFamily
-from pldmm_offline.omrl import methods
+from pldmm_offline.omrl import Resumable, methods
 from pldmm_offline.ppo import policies_act, ppo_in_model, train_ppo_in_model
 
 from .context import StageContext, dataset_tasks, load_personalized, load_split, seed_for
@@ -245,8 +245,11 @@ def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
     train = [_unit_batch(d, low, high) for _, d in load_split(ctx, "train")]
     test = [(t, _unit_batch(d, low, high)) for t, d in load_split(ctx, "test")]
     method = methods()[code][1](train, cfg)
-    pre_losses = method.pretrain()
+    pre_losses = method.pretrain()  # deterministic: a resumed run pretrains again, then restores
     curves: dict[str, list[list[float]]] = {t["task_id"]: [] for t, _ in test}
+    work = ctx.lake.work(ctx.keys[code].kind, ctx.keys[code].key)
+    resumable = isinstance(method, Resumable) and bool(method.RESUMABLE)
+    saved = work.load_checkpoint("meta-training", ctx.device) if resumable else None
 
     def returns_of(i: int, params: dict, adapted: Any) -> np.ndarray:
         def to_env(obs: torch.Tensor) -> torch.Tensor:
@@ -263,11 +266,21 @@ def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
         )
 
     def evaluate() -> None:
+        """A curve point on every test task, then (resumable methods) the checkpoint a killed
+        run resumes from: the trainer's state and the curve so far."""
         for i, (t, b) in enumerate(test):
             r = returns_of(i, t["params"], method.adapt(b))
             curves[t["task_id"]].append([method.step, float(np.mean(r)), float(np.std(r))])
+        if resumable:
+            state = {"method": cast(Resumable, method).training_state(), "curves": curves}
+            work.save_checkpoint("meta-training", to_cpu(state))
 
-    evaluate()
+    if saved is not None:
+        cast(Resumable, method).restore_training_state(saved["method"])
+        curves = saved["curves"]
+        ctx.reporter.log(f"{code}: resuming meta-training at step {method.step}")
+    else:
+        evaluate()
     with ctx.reporter.bar(f"{code}: meta-training", cfg.steps) as bar:
         while method.step < cfg.steps:
             method.train_step()

@@ -152,3 +152,68 @@ def test_merpo_beats_a_task_blind_merpo_on_the_two_tasks():
         )
 
     assert score(merpo) > score(blind) + 2.0, (score(merpo), score(blind))
+
+
+def test_a_killed_meta_training_resumes_from_its_last_curve_point(tmp_path):
+    """FOCAL, MACAW and MerPO on pipelines/omrl_quick.toml's data at budgets of seconds: a run
+    killed after the curve point at step 2 resumes there and commits what the uninterrupted
+    run commits, byte for byte."""
+    import contextlib
+    import shutil
+    from pathlib import Path
+
+    import pytest
+
+    from lake.store import Lake
+    from pipelines.cache import plan
+    from pipelines.progress import Bar, Reporter
+    from pipelines.runner import run_pipeline
+    from pipelines.spec import load_spec
+    from pipelines.stages import make_context, run_stage
+
+    text = (Path(__file__).parents[1] / "pipelines" / "omrl_quick.toml").read_text()
+    pipe = tmp_path / "omrl.toml"
+    pipe.write_text(
+        text + "\n[tasks]\ntrain = [{goal_x = 0.5, goal_y = 0.5}, {goal_x = -0.5, goal_y = 0.5}]\n"
+        "test = [{goal_x = 0.0, goal_y = 0.8}]\n"
+    )
+    cut = ["behavior.timesteps=256", "collect.train_trajectories=2", "collect.test_trajectories=2"]
+    budget = ("steps=4", "eval_every=2")
+    cut += [f"{code}.{k}" for code in ("focal", "macaw", "merpo") for k in budget]
+    cut += ["focal.encoder_steps=2", "merpo.model_steps=2", "merpo.bc_steps=2"]
+    cut += ["merpo.adapt_steps=2", "merpo.rollout_batch=8", "merpo.rollout_every=1"]
+    spec = load_spec(pipe, cut)
+    whole = Lake(tmp_path / "whole")
+    run_pipeline(spec, whole, reporter=Reporter(False), until="collect")
+
+    class KilledAtStep3(Reporter):
+        @contextlib.contextmanager
+        def bar(self, description, total):
+            class _Bar(Bar):
+                def update(self, completed):
+                    if "meta-training" in description and completed == 3:
+                        raise KeyboardInterrupt
+
+            yield _Bar()
+
+    class Logged(Reporter):
+        lines: list[str] = []
+
+        def log(self, message):
+            self.lines.append(message)
+
+    for code in ("focal", "macaw", "merpo"):
+        run_stage(make_context(whole, spec, Reporter(False)), code)
+        fresh = Lake(tmp_path / f"fresh-{code}")
+        for stage in ("behavior", "collect"):
+            k = plan(spec)[stage]
+            shutil.copytree(whole.get(k.kind, k.key).path, fresh.root / k.kind / k.key)
+        with pytest.raises(KeyboardInterrupt):
+            run_stage(make_context(fresh, spec, KilledAtStep3(False)), code)
+        logged = Logged(False)
+        run_stage(make_context(fresh, spec, logged), code)
+        assert f"{code}: resuming meta-training at step 2" in logged.lines
+        k = plan(spec)[code]
+        done, again = whole.get(k.kind, k.key), fresh.get(k.kind, k.key)
+        for name in ("results.json", f"{code}.pt"):
+            assert again.file(name).read_bytes() == done.file(name).read_bytes(), (code, name)

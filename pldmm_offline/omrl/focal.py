@@ -60,6 +60,7 @@ from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
 from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
+from . import Resumable
 
 
 @dataclass(frozen=True)
@@ -151,7 +152,7 @@ class Gaussian(nn.Module):
         return torch.tanh(self.dist(x)[0])
 
 
-class FOCAL:
+class FOCAL(Resumable):
     """FOCAL on the training tasks' transitions; actions in [-1, 1]^A (scale outside).
 
     ``tasks`` holds one :class:`Batch` per training task. ``fit_encoder`` then ``fit_policy``
@@ -159,6 +160,11 @@ class FOCAL:
     vector, ``act(obs, z)`` the deterministic action. It runs on the device of ``tasks``
     (networks initialized on the CPU from the seed, then moved there).
     """
+
+    RESUMABLE = (
+        *("encoder", "actor", "behaviour", "critic", "target"),
+        *("enc_opt", "actor_opt", "bc_opt", "critic_opt", "generator", "step", "_z"),
+    )
 
     def __init__(self, tasks: Sequence[Batch], cfg: FOCALConfig) -> None:
         self.tasks, self.cfg = list(tasks), cfg

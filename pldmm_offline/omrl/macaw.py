@@ -49,6 +49,7 @@ from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
 from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
+from . import Resumable
 
 Params = dict[str, torch.Tensor]
 
@@ -112,8 +113,10 @@ class Policy(nn.Module):
         return logp, adv, torch.tanh(mean)
 
 
-class MACAW:
+class MACAW(Resumable):
     """MACAW on the training tasks' transitions (one :class:`Batch` each; actions in [-1, 1])."""
+
+    RESUMABLE = ("value", "policy", "opt", "generator", "step")
 
     def __init__(self, tasks: Sequence[Batch], cfg: MACAWConfig) -> None:
         """On the device of ``tasks`` (networks initialized on the CPU from the seed, moved)."""

@@ -105,6 +105,7 @@ from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
 from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
+from . import Resumable
 
 
 @dataclass(frozen=True)
@@ -227,6 +228,16 @@ class TaskBuffer:
                 buf.columns[k][t, :n] = getattr(b, k).to(device)
             buf.size[t] = n
         return buf
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The rows and the write positions (a resumed run's buffer: :class:`Resumable`)."""
+        return {"size": self.size, "pos": self.pos, **self.columns}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.size.copy_(state["size"])
+        self.pos.copy_(state["pos"])
+        for k, column in self.columns.items():
+            column.copy_(state[k])
 
     def add(self, b: Batch, keep: torch.Tensor) -> None:
         """Rows of ``b`` (fields (T, R, ·), R <= capacity) where ``keep`` (T, R) holds."""
@@ -564,10 +575,16 @@ class RAC:
 
 
 # ----- MerPO ---------------------------------------------------------------------------------
-class MerPO:
+class MerPO(Resumable):
     """MerPO on the training tasks' transitions (one :class:`Batch` each; actions in [-1, 1]),
     an :class:`~pldmm_offline.omrl.OfflineMetaPolicy`. Everything lives on ``device`` (default:
     the device of the tasks' tensors)."""
+
+    RESUMABLE = (
+        *("model", "meta", "meta_opt", "generator", "step"),
+        *("rac.actor", "rac.critic", "rac.target", "rac.actor_opt", "rac.critic_opt"),
+        *("rac.model_data", "rac.step"),
+    )
 
     def __init__(
         self, tasks: Sequence[Batch], cfg: MerPOConfig, device: torch.device | str | None = None
