@@ -10,7 +10,10 @@ first stage that reads anything downstream of it.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,17 +22,19 @@ import numpy as np
 import torch
 from torch import nn
 
+from lake.durable import remove_tree
 from lake.errors import LakeError, MissingArtifactError
 from lake.store import Artifact, Lake
 from lake.tensors import load_pt
 from lake.transitions import read_task
+from lake.work import WorkArea
 from pldmm_offline.adaptation import Personalized
 from pldmm_offline.data import DataError, Transitions
 from pldmm_offline.families import TaskFamily, get_family
 from pldmm_offline.families.tasks import TaskSet
 from pldmm_offline.inference import TaskInference
 
-from .cache import StageKey
+from .cache import KEY_LENGTH, StageKey, canonical_json
 from .progress import Reporter
 from .spec import PipelineSpec
 
@@ -99,6 +104,35 @@ class StageContext:
             art = self.upstream(up)
             out[f"{art.kind}/{art.key}"] = art.digest
         return out
+
+
+@contextlib.contextmanager
+def shelf(
+    ctx: StageContext, stage: str, what: dict[str, Any], made_of: Sequence[str]
+) -> Iterator[WorkArea]:
+    """Finished units of ``stage`` that outlive its commit (:meth:`lake.store.Lake.units`),
+    held under the shelf's lease while the caller fills it.
+
+    The shelf is named by what decides its units: the stage's version, libraries and family
+    (from its key's inputs), ``what`` (the settings that matter, as the caller picks them) and
+    the manifest digests of the artifacts ``made_of`` (a rebuilt model is another shelf, even
+    under its old key). So another key of the stage that shares those, a run that adds a
+    method or grows its repeats, reuses the units; ``--force`` on the stage empties the
+    shelves it uses once and redoes them."""
+    k = ctx.keys[stage]
+    identity = {
+        **{f: k.inputs[f] for f in ("stage_version", "schema_version", "libraries", "family")},
+        **what,
+        "made_of": {s: ctx.upstream(s).digest for s in sorted(made_of)},
+    }
+    name = hashlib.sha256(canonical_json(identity).encode()).hexdigest()[:KEY_LENGTH]
+    with ctx.lake.unit_lease(k.kind, name, on_wait=ctx.reporter.log):
+        area = ctx.lake.units(k.kind, name)
+        if stage in ctx.forced and name not in ctx.renewed:  # --force: redo, not reuse
+            remove_tree(area.path)
+            area = ctx.lake.units(k.kind, name)
+            ctx.renewed.add(name)
+        yield area
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ import torch
 
 from lake.store import ArtifactWriter
 from lake.tensors import load_pt
+from lake.work import WorkArea
 from pldmm_offline.adaptation import Personalized
 from pldmm_offline.combo import COMBO, actors_act, train_combos
 from pldmm_offline.combo import Batch as ComboBatch
@@ -23,9 +24,9 @@ from pldmm_offline.device import to_cpu
 from pldmm_offline.evaluation import Policy, Run, Summary, episode_returns, runs_returns, stateless
 from pldmm_offline.families import TaskFamily
 from pldmm_offline.omrl import Resumable, methods
-from pldmm_offline.ppo import policies_act, ppo_in_model, train_ppo_in_model
+from pldmm_offline.ppo import PPOConfig, policies_act, ppo_in_model, train_ppo_in_model
 
-from .context import StageContext, dataset_tasks, load_personalized, load_split, seed_for
+from .context import StageContext, dataset_tasks, load_personalized, load_split, seed_for, shelf
 from .errors import PipelineError
 
 
@@ -38,17 +39,21 @@ def returns_together(
     return runs_returns(ctx.family, runs, act_of, steps, device=ctx.device)
 
 
-def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
-    """PPO inside each test task's personalized model, evaluated in the true test env (§5.4):
-    ``repeats`` independent runs per task, each evaluated on its own episodes; the episodes of
-    every run of every task are stepped as one batch once all runs are trained."""
-    cfg, fam = ctx.spec.ppo, ctx.family
-    assert cfg is not None  # the stage runs only with a [ppo] table (plan)
-    models = load_personalized(ctx)
-    tasks = dataset_tasks(ctx, "test")
-    work = ctx.lake.work(ctx.keys["ppo"].kind, ctx.keys["ppo"].key)
-    agents, runs, curves = [], [], []  # per (task, repeat), task-major
-    episodes = cfg.eval_episodes * cfg.eval_repeats
+_NOT_TRAINED = frozenset({"repeats", "eval_episodes", "eval_repeats", "evaluate"})  # ppo's key
+
+
+def _ppo_runs(
+    ctx: StageContext,
+    cfg: PPOConfig,
+    models: dict[str, Personalized],
+    tasks: list[dict],
+    work: WorkArea,
+    w: ArtifactWriter,
+) -> list[tuple[int, int, Any, list]]:
+    """Every (task, run) of the PPO stage, trained, or loaded from its unit on ``work`` (one
+    sealed unit per run: its weights and learning curve), its weights copied into the
+    artifact: (task index, run, agent, curve), task-major."""
+    fam, out = ctx.family, []
     for i, t in enumerate(tasks):
         tid, params = t["task_id"], t["params"]
         for r in range(cfg.repeats):
@@ -62,7 +67,7 @@ def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
                 with work.write_unit(unit) as tmp:
                     torch.save(to_cpu(agent.policy.state_dict()), tmp / "policy.pt")
                     (tmp / "curve.json").write_text(json.dumps(curve))
-            else:  # trained by a run that was killed later: its weights, in a fresh agent
+            else:  # trained by an earlier run of the stage: its weights, in a fresh agent
                 agent, _ = ppo_in_model(models[tid], fam, params, run_cfg)
                 agent.policy.load_state_dict(load_pt(done / "policy.pt", map_location=ctx.device))
                 curve = json.loads((done / "curve.json").read_text())
@@ -70,9 +75,30 @@ def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
             sealed = work.unit(unit)  # the weights as trained, byte for byte
             assert sealed is not None  # written above or by the earlier run
             shutil.copyfile(sealed / "policy.pt", w.file(f"ppo-{tid}{suffix}.pt"))
-            agents.append(agent)
-            runs.append(Run(params, episodes, seed_for(cfg.seed, i, 2, r)))
-            curves.append(curve)
+            out.append((i, r, agent, curve))
+    return out
+
+
+def stage_ppo(ctx: StageContext, w: ArtifactWriter) -> None:
+    """PPO inside each test task's personalized model, evaluated in the true test env (§5.4):
+    ``repeats`` independent runs per task, each evaluated on its own episodes; the episodes of
+    every run of every task are stepped as one batch once all runs are trained."""
+    cfg = ctx.spec.ppo
+    assert cfg is not None  # the stage runs only with a [ppo] table (plan)
+    models = load_personalized(ctx)
+    tasks = dataset_tasks(ctx, "test")
+    agents, runs, curves = [], [], []  # per (task, repeat), task-major
+    episodes = cfg.eval_episodes * cfg.eval_repeats
+    # the trained runs are shelved by what decides them: not the number of runs, nor how they
+    # are evaluated, so a stage that grows `repeats` or its evaluation trains only what is new
+    config = ctx.keys["ppo"].inputs["config"]
+    what = {"part": "runs", "config": {k: v for k, v in config.items() if k not in _NOT_TRAINED}}
+    with shelf(ctx, "ppo", what, ["adapt"]) as work:
+        trained = _ppo_runs(ctx, cfg, models, tasks, work, w)
+    for i, r, agent, curve in trained:
+        agents.append(agent)
+        runs.append(Run(tasks[i]["params"], episodes, seed_for(cfg.seed, i, 2, r)))
+        curves.append(curve)
     ctx.reporter.log(f"ppo: {len(runs) * episodes} evaluation episodes in the true envs")
     returns = returns_together(ctx, runs, lambda owner: policies_act(agents, owner))
     results = []

@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import hashlib
 import json
 import resource
 import shutil
@@ -29,7 +28,6 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from lake.durable import remove_tree
 from lake.store import SCHEMA_VERSION, ArtifactWriter, Lake
 from lake.tensors import load_pt
 from lake.transitions import read_task, write_any
@@ -62,7 +60,7 @@ from pldmm_offline.planning import (
 from pldmm_offline.refine import TaskTrajectories, diagnose, fit_probe, refine_adapted
 from pldmm_offline.training import TaskLabels, Trainer
 
-from .cache import KEY_LENGTH, OMRL_CODES, STAGES, canonical_json, plan
+from .cache import OMRL_CODES, STAGES, plan
 from .context import (
     StageContext,
     StageOutcome,
@@ -72,6 +70,7 @@ from .context import (
     load_personalized,
     load_split,
     seed_for,
+    shelf,
     task_ids,
     task_vector,
 )
@@ -669,22 +668,14 @@ def method_units(
     (``made_of``: a rebuilt model is another identity, even under its old key). So a run that
     adds a method, grows ``mpc_repeats`` or changes only the planner (for the errors) reuses
     every unit it shares with an earlier run; ``--force`` redoes them."""
-    k = ctx.keys["evaluate"]
+    config = ctx.keys["evaluate"].inputs["config"]
     drop = _BESIDE_THE_UNITS | _OTHER_PART[part]
-    identity = {
+    what = {
         "part": part,
-        **{f: k.inputs[f] for f in ("stage_version", "schema_version", "libraries", "family")},
-        "config": {n: v for n, v in k.inputs["config"].items() if n not in drop},
+        "config": {n: v for n, v in config.items() if n not in drop},
         "settings": settings,
-        "made_of": {s: ctx.upstream(s).digest for s in sorted(made_of)},
     }
-    name = hashlib.sha256(canonical_json(identity).encode()).hexdigest()[:KEY_LENGTH]
-    with ctx.lake.unit_lease(k.kind, name, on_wait=ctx.reporter.log):
-        area = ctx.lake.units(k.kind, name)
-        if "evaluate" in ctx.forced and name not in ctx.renewed:  # --force: redo, not reuse
-            remove_tree(area.path)
-            area = ctx.lake.units(k.kind, name)
-            ctx.renewed.add(name)
+    with shelf(ctx, "evaluate", what, made_of) as area:
         yield WorkUnits(area)
 
 

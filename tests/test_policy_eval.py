@@ -264,7 +264,7 @@ def test_a_killed_ppo_stage_resumes_at_the_first_untrained_run(tmp_path, tiny_do
 
     with pytest.raises(KeyboardInterrupt):
         run_stage(make_context(fresh, spec, Killed(enabled=False)), "ppo")
-    work = fresh.root / "_work" / k.kind / k.key
+    (work,) = (fresh.root / "_units" / k.kind).iterdir()  # the shelf of the trained runs
     assert sorted(p.name for p in work.iterdir() if not p.name.startswith(".")) == [
         "test-00",
         "test-00-run1",
@@ -281,4 +281,16 @@ def test_a_killed_ppo_stage_resumes_at_the_first_untrained_run(tmp_path, tiny_do
     assert again.file("results.json").read_text() == done.file("results.json").read_text()
     for name in ("ppo-test-00.pt", "ppo-test-00-run1.pt", "ppo-test-01-run1.pt"):
         assert again.file(name).read_bytes() == done.file(name).read_bytes()
-    assert result.stages["ppo"].key == k.key and not work.exists()
+    assert result.stages["ppo"].key == k.key and not (fresh.root / "_work" / k.kind).exists()
+    # a third run per task and more evaluation episodes: another key, the four runs reused
+    tiny_doc["ppo"] |= {"repeats": 3, "eval_episodes": 3}
+    grown = spec_from_dict(tiny_doc)
+    log.clear()
+    run_stage(make_context(fresh, grown, Logged(enabled=False)), "ppo")
+    assert sum("trained by an earlier run" in m for m in log) == 4
+    g = plan(grown)["ppo"]
+    assert g.key != k.key
+    more = fresh.get(g.kind, g.key)
+    for name in ("ppo-test-00.pt", "ppo-test-01-run1.pt"):
+        assert more.file(name).read_bytes() == done.file(name).read_bytes()
+    assert more.file("ppo-test-01-run2.pt").is_file()
