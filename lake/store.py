@@ -215,6 +215,13 @@ class Lake:
         """Scratch space that survives a killed run (checkpoints); removed on commit."""
         return self.work(kind, key).path
 
+    def has_work(self, kind: str, key: str) -> bool:
+        """Whether ``kind/key`` has scratch state left by an earlier, unfinished run (without
+        making the folder)."""
+        self._check(kind, key)
+        folder = self.root / "_work" / kind / key
+        return folder.is_dir() and any(not p.name.startswith(".") for p in folder.iterdir())
+
     def work(self, kind: str, key: str) -> WorkArea:
         """The units and checkpoints of the unfinished ``kind/key`` (hold its lease)."""
         self._check(kind, key)

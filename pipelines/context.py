@@ -48,6 +48,7 @@ class StageContext:
     read: dict[str, str] = field(default_factory=dict)  # "kind/key" -> digest of what was read
     forced: set[str] = field(default_factory=set)  # the stage being redone with --force, if any
     renewed: set[str] = field(default_factory=set)  # unit shelves that --force emptied
+    reused: bool = False  # a shelf held finished units when the running stage opened it
 
     @property
     def family(self) -> TaskFamily:
@@ -132,6 +133,7 @@ def shelf(
             remove_tree(area.path)
             area = ctx.lake.units(k.kind, name)
             ctx.renewed.add(name)
+        ctx.reused |= any(not p.name.startswith(".") for p in area.path.iterdir())
         yield area
 
 

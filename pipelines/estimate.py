@@ -7,7 +7,10 @@ gradient steps × batch rows × decoder width² for training, model rows planned
 …) and *seconds-per-work* is learned from the lake: the median over committed artifacts of the
 same stage and family, else of the same stage, else :data:`DEFAULT_RATES`, measured on the
 reference machine (2 cores, CPU torch), in CPU seconds of one thread (a manifest's
-``cpu_seconds``, else its wall ``seconds``). An estimate is a forecast,
+``cpu_seconds``, else its wall ``seconds``). A ``partial`` timing (a stage resumed from its
+scratch state, or fed by shelved units) is not a whole stage's and teaches no rate; artifacts
+from before that flag existed carry none, so a resumed one among them can still mislead (the
+CartPole paper run's train artifact holds 354 s for its last 20k of 2e5 steps). An estimate is a forecast,
 not a promise: it is only as good as the artifacts it learned from, and says which it used.
 """
 
@@ -216,6 +219,8 @@ class RateBook:
             if not lake.exists(kind, key):
                 continue
             timing = lake.get(kind, key).manifest.get("timing") or {}
+            if timing.get("partial"):  # resumed, or fed by shelved units: not the whole work
+                continue
             # CPU seconds where the manifest has them (a loaded machine stretches wall time)
             seconds = timing.get("cpu_seconds") or timing.get("seconds")
             work = work_of(stage, spec)

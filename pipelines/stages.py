@@ -831,9 +831,12 @@ def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcom
     with ctx.lake.lease(k.kind, k.key, on_wait=ctx.reporter.log):
         if ctx.lake.exists(k.kind, k.key) and not force:
             return StageOutcome(stage, k.key, True, time.perf_counter() - t0)
+        # scratch state of a killed run (a checkpoint, finished units): this run does less
+        resumed = ctx.lake.has_work(k.kind, k.key)
         with ctx.lake.commit(k.kind, k.key, k.inputs, replace=force, upstream=upstream) as w:
-            if force:  # a stage that reuses shelved units redoes them (method_units)
+            if force:  # a stage that reuses shelved units redoes them (context.shelf)
                 ctx.forced.add(stage)
+            ctx.reused = False
             try:
                 stage_function(stage)(ctx, w)
             finally:
@@ -841,6 +844,9 @@ def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcom
             w.timing = {  # what `pldmm sweep plan` learns its cost estimates from
                 "seconds": round(time.perf_counter() - t0, 3),
                 "cpu_seconds": round(time.process_time() - cpu0, 3),
+                # part of the work was done before (resumed, or units from a shelf): the time
+                # is not the whole stage's, so the estimator does not learn a rate from it
+                "partial": resumed or ctx.reused,
                 "threads": torch.get_num_threads(),
                 # peak resident memory of this process up to the stage's end (getrusage: KiB
                 # on Linux); the stage's own peak when it ran alone in its process (a sweep

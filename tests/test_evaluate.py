@@ -118,6 +118,11 @@ def test_evaluate_resumes_per_task_and_repeat_with_the_ceiling(tiny_run, tiny_do
     assert speed["test-00-ceiling"]["actions"] > 0
 
 
+def _kind_key(spec):
+    k = plan(spec)["evaluate"]
+    return k.kind, k.key
+
+
 def _unit(shelves, name):
     """The one shelved unit file ``name`` (``task/unit``) under ``shelves``."""
     (path,) = shelves.glob(f"*/{name}")
@@ -132,12 +137,13 @@ def _mark(unit, returns=(123.0, 123.0)):
 
 def test_a_run_that_adds_a_method_or_repeats_reuses_the_shelved_units(tiny_run, tiny_doc, tmp_path):
     lake, spec, _ = tiny_run
-    first = json.loads(_evaluate_artifact(lake, spec).file("results.json").read_text())
     fresh = Lake(tmp_path / "lake")
-    for stage in ("behavior", "collect", "train", "adapt", "evaluate"):
+    for stage in ("behavior", "collect", "train", "adapt"):
         k = plan(spec)[stage]
         shutil.copytree(lake.get(k.kind, k.key).path, fresh.root / k.kind / k.key)
-    shutil.copytree(lake.root / "_units", fresh.root / "_units")  # what the first run shelved
+    run_stage(make_context(fresh, spec, Reporter(enabled=False)), "evaluate")  # the first run
+    first = json.loads(_evaluate_artifact(fresh, spec).file("results.json").read_text())
+    assert fresh.get(*_kind_key(spec)).manifest["timing"]["partial"] is False
     shelves = fresh.root / "_units" / plan(spec)["evaluate"].kind
     _mark(_unit(shelves, "test-02/pldmm-mpc-r1.json"))
     # one more repeat, the ceiling and the oracle: a new evaluate key, PLDMM's units reused
@@ -151,6 +157,7 @@ def test_a_run_that_adds_a_method_or_repeats_reuses_the_shelved_units(tiny_run, 
     run_stage(run, "evaluate")
     rows = json.loads(fresh.get(k.kind, k.key).file("results.json").read_text())
     assert rows[2]["mpc_returns"][1] == [123.0, 123.0]  # the marked unit, not recomputed
+    assert fresh.get(k.kind, k.key).manifest["timing"]["partial"] is True  # fed by the shelves
     for row, old in zip(rows, first):
         assert len(row["mpc_returns"]) == 3 and row["mpc_returns"][0] == old["mpc_returns"][0]
         assert row["prediction_error"] == old["prediction_error"]

@@ -142,6 +142,14 @@ def test_train_resumes_from_its_checkpoint(tiny_run, tiny_doc, tmp_path):
     assert resumed.first_update == 10 and not outcome.cached
     assert (fresh.root / "models" / k.key / MANIFEST).is_file()
     assert not (fresh.root / "_work" / "models" / k.key).exists()
+    # the resumed run's time is not the whole training's: the estimator learns nothing from it
+    assert fresh.get(k.kind, k.key).manifest["timing"]["partial"] is True
+    assert lake.get(k.kind, k.key).manifest["timing"]["partial"] is False
+    from pipelines.estimate import RateBook
+
+    units = {k.key: ("train", k.kind, spec)}
+    assert RateBook.from_lake(fresh, units).samples == []
+    assert len(RateBook.from_lake(lake, units).samples) == 1
     # resuming reproduces the uninterrupted run's weights
     a = torch.load(fresh.get(k.kind, k.key).file("model.pt"), weights_only=True)
     b = torch.load(lake.get(k.kind, k.key).file("model.pt"), weights_only=True)
