@@ -10,8 +10,9 @@ reference machine (2 cores, CPU torch), in CPU seconds of one thread (a manifest
 ``cpu_seconds``, else its wall ``seconds``). A ``partial`` timing (a stage resumed from its
 scratch state, or fed by shelved units) is not a whole stage's and teaches no rate; artifacts
 from before that flag existed carry none, so a resumed one among them can still mislead (the
-CartPole paper run's train artifact holds 354 s for its last 20k of 2e5 steps). An estimate is a forecast,
-not a promise: it is only as good as the artifacts it learned from, and says which it used.
+CartPole paper run's train artifact holds 354 s for its last 20k of 2e5 steps). An estimate
+is a forecast, not a promise: it is only as good as the artifacts it learned from, and says
+which it used.
 """
 
 from __future__ import annotations
