@@ -286,3 +286,20 @@ def test_bench_plan_times_a_pipelines_trained_model_with_and_without_compaction(
     assert doc["compaction_speedup"] > 0
     empty = CliRunner().invoke(app, [*args[:4], "--lake", str(tmp_path / "none"), "--json"])
     assert empty.exit_code == 2 and "error:" in empty.stderr  # no lake there: one line
+
+
+def test_lake_gc_lists_the_shelves_only_when_asked(tiny_run):
+    from typer.testing import CliRunner
+
+    from cli.app import app
+
+    lake, _, _ = tiny_run
+    shelves = sorted((lake.root / "_units" / "evals").iterdir())
+    assert shelves  # the tiny run's evaluate shelved its units
+    args = ["lake", "gc", "--lake", str(lake.root), "--dry-run", "--grace", "0"]
+    plain = CliRunner().invoke(app, args)
+    assert plain.exit_code == 0 and "_units" not in plain.stdout
+    asked = CliRunner().invoke(app, [*args, "--units"])
+    assert asked.exit_code == 0
+    assert all(f"would remove _units/evals/{p.name}" in asked.stdout for p in shelves)
+    assert all(p.is_dir() for p in shelves)  # a dry run removes nothing
