@@ -129,7 +129,8 @@ def lake_gc(
         typer.Option(
             "--units",
             help="Also remove the reusable units (_units/: evaluate's per-method episodes and "
-            "errors, which a later run that adds a method or repeats would reuse).",
+            "errors, PPO's trained runs, which a later run that adds a method or repeats "
+            "would reuse).",
         ),
     ] = False,
 ) -> None:

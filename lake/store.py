@@ -55,7 +55,7 @@ from .durable import (
 from .errors import LakeError, MissingArtifactError
 from .lease import LocalLeases, Waiting, _Leases
 from .names import KEY, BadNameError, check_file_name, check_key, inside
-from .work import WorkArea
+from .work import WorkArea, holds_work
 
 __all__ = ["Artifact", "ArtifactWriter", "Lake", "manifest_digest", "sha256_file"]
 
@@ -219,8 +219,7 @@ class Lake:
         """Whether ``kind/key`` has scratch state left by an earlier, unfinished run (without
         making the folder)."""
         self._check(kind, key)
-        folder = self.root / "_work" / kind / key
-        return folder.is_dir() and any(not p.name.startswith(".") for p in folder.iterdir())
+        return holds_work(self.root / "_work" / kind / key)
 
     def work(self, kind: str, key: str) -> WorkArea:
         """The units and checkpoints of the unfinished ``kind/key`` (hold its lease)."""

@@ -41,6 +41,11 @@ from .tensors import load_pt, save_pt
 UNIT_SEAL = "_unit.json"
 
 
+def holds_work(folder: Path) -> bool:
+    """Whether ``folder`` holds finished units or a checkpoint (temporary entries aside)."""
+    return folder.is_dir() and any(not p.name.startswith(".") for p in folder.iterdir())
+
+
 class WorkArea:
     """The scratch folder of one key (see the module doc)."""
 

@@ -27,7 +27,7 @@ from lake.errors import LakeError, MissingArtifactError
 from lake.store import Artifact, Lake
 from lake.tensors import load_pt
 from lake.transitions import read_task
-from lake.work import WorkArea
+from lake.work import WorkArea, holds_work
 from pldmm_offline.adaptation import Personalized
 from pldmm_offline.data import DataError, Transitions
 from pldmm_offline.families import TaskFamily, get_family
@@ -133,7 +133,7 @@ def shelf(
             remove_tree(area.path)
             area = ctx.lake.units(k.kind, name)
             ctx.renewed.add(name)
-        ctx.reused |= any(not p.name.startswith(".") for p in area.path.iterdir())
+        ctx.reused |= holds_work(area.path)
         yield area
 
 

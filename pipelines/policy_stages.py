@@ -67,14 +67,14 @@ def _ppo_runs(
                 with work.write_unit(unit) as tmp:
                     torch.save(to_cpu(agent.policy.state_dict()), tmp / "policy.pt")
                     (tmp / "curve.json").write_text(json.dumps(curve))
+                done = work.unit(unit)  # the weights as trained, sealed
+                assert done is not None
             else:  # trained by an earlier run of the stage: its weights, in a fresh agent
                 agent, _ = ppo_in_model(models[tid], fam, params, run_cfg)
                 agent.policy.load_state_dict(load_pt(done / "policy.pt", map_location=ctx.device))
                 curve = json.loads((done / "curve.json").read_text())
                 ctx.reporter.log(f"ppo: {unit} trained by an earlier run, reused")
-            sealed = work.unit(unit)  # the weights as trained, byte for byte
-            assert sealed is not None  # written above or by the earlier run
-            shutil.copyfile(sealed / "policy.pt", w.file(f"ppo-{tid}{suffix}.pt"))
+            shutil.copyfile(done / "policy.pt", w.file(f"ppo-{tid}{suffix}.pt"))  # byte for byte
             out.append((i, r, agent, curve))
     return out
 

@@ -553,8 +553,8 @@ def prediction_units(
     out: list[tuple[dict, dict[str, Path]]] = [({}, {}) for _ in tasks]
     for actions, (policy, salt) in sources.items():
         names = [f"{t.task_id}/{label}-errors-{actions}" for t in tasks]
-        with units(actions) as shelf:
-            missing = [j for j, name in enumerate(names) if not shelf.has(name, ".npz")]
+        with units(actions) as shelved:
+            missing = [j for j, name in enumerate(names) if not shelved.has(name, ".npz")]
             if missing:
                 errors = prediction_errors(
                     fam,
@@ -566,8 +566,8 @@ def prediction_units(
                     policy,
                 )
                 for j, pe in zip(missing, errors):
-                    shelf.put_arrays(names[j], _errors_unit(pe, stats))
-            paths = [shelf.arrays(name, dict) for name in names]  # sealed above or before
+                    shelved.put_arrays(names[j], _errors_unit(pe, stats))
+            paths = [shelved.arrays(name, dict) for name in names]  # sealed above or before
         suffix = "" if actions == "random" else "_behavior"
         for j, (t, path) in enumerate(zip(tasks, paths)):
             row, files = out[j]
@@ -611,8 +611,8 @@ def evaluate_models(
             for pm, t in zip(models, tasks)
         ]
         online = isinstance(planned[0], OnlineAdaptive)
-        with method_units(ctx, "mpc", made_of, extra) as shelf:
-            plans = plan_episodes(ctx, shelf, label, tasks, planned, rewards, online)
+        with method_units(ctx, "mpc", made_of, extra) as shelved:
+            plans = plan_episodes(ctx, shelved, label, tasks, planned, rewards, online)
         for t, row, task_units in zip(tasks, rows, plans):
             row |= _plan_fields("mpc", task_units)
             speed[f"{t.task_id}-{label}"] = _speed(task_units)
@@ -734,10 +734,10 @@ def stage_evaluate(ctx: StageContext, w: ArtifactWriter) -> None:
             speed |= more_speed
             bar.advance()
         if planning and cfg.ceiling:  # the same planner on the true dynamics
-            with method_units(ctx, "mpc", ("collect",), {}) as shelf:  # collect: the tasks
+            with method_units(ctx, "mpc", ("collect",), {}) as shelved:  # collect: the tasks
                 done = plan_episodes(
                     ctx,
-                    shelf,
+                    shelved,
                     "ceiling",
                     tasks,
                     [KnownDynamics.of(fam, t.params) for t in tasks],
