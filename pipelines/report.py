@@ -199,7 +199,8 @@ def gather(lake: Lake, keys: set[str] | None = None) -> list[dict]:
         }
         readings = _paper_readings(run)
         created = run.evaluate.manifest.get("created")
-        predicted = run.evaluate.manifest["inputs"].get("config", {}).get("prediction_repeats")
+        # §5.3's episodes behind every error row
+        errors = run.evaluate.manifest["inputs"].get("config", {}).get("prediction_repeats")
         for r in run.evaluate.metrics["results"]:
             base = {
                 "setting": run.setting,
@@ -213,7 +214,6 @@ def gather(lake: Lake, keys: set[str] | None = None) -> list[dict]:
                 "key": run.evaluate.key,
                 "created": created,
             }
-            errors = predicted  # §5.3's episodes behind every error row
             models = {run.method: r}
             if isinstance(r.get("oracle"), dict):
                 models["oracle"] = r["oracle"]
