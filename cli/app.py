@@ -27,6 +27,7 @@ from . import (  # noqa: F401  (register the subcommand groups)
     bench_cmds,
     lake_cmds,
     metrics_cmds,
+    publish_cmds,
     report_cmds,
     sweep_cmds,
 )

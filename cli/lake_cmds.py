@@ -13,7 +13,7 @@ from rich.table import Table
 
 from lake.errors import LakeError
 from lake.remote import open_lake
-from lake.store import GRACE_S, Lake
+from lake.store import GRACE_S, Lake, not_published
 from pipelines.errors import PipelineError
 from pipelines.sharing import (
     export_artifact,
@@ -108,7 +108,14 @@ def lake_verify(
     problems = store.verify(arts)
     for line in problems:
         typer.echo(line)
-    typer.echo(f"{len(arts)} artifacts checked, {len(problems)} problems", err=True)
+    absent = [a for a in arts if not_published(a.manifest)]
+    note = (
+        f", {len(absent)} not published in full ("
+        f"{sum(len(not_published(a.manifest)) for a in absent)} files left out by the size rule)"
+        if absent
+        else ""
+    )
+    typer.echo(f"{len(arts)} artifacts checked, {len(problems)} problems{note}", err=True)
     if problems:
         raise typer.Exit(1)
 

@@ -106,6 +106,12 @@ def manifest_problems(kind: str, key: str, manifest: object) -> builtins.list[st
     return out
 
 
+def not_published(manifest: dict) -> builtins.list[str]:
+    """The files a published lake left out of this artifact (``lake.publish``; empty: none)."""
+    names = (manifest.get("published") or {}).get("left_out") or []
+    return [n for n in names if isinstance(n, str)]
+
+
 @dataclass(frozen=True)
 class Artifact:
     """A committed artifact: its folder and its manifest."""
@@ -137,6 +143,7 @@ class ArtifactWriter:
         self.metrics: dict = {}
         self.row_counts: dict[str, int] = {}
         self.timing: dict = {}  # how long the work took (seconds, cpu_seconds, threads)
+        self.provenance: dict = {}  # where it came from (pipelines.provenance); not identity
         self._nonce = uuid.uuid4().hex
         (path / self.SENTINEL).write_text(self._nonce)
 
@@ -321,6 +328,7 @@ class Lake:
         if problems:
             return problems
         listed = a.manifest["files"]
+        absent = set(not_published(a.manifest))  # a published lake's left-out payload
         stats, out = [], []
         for name, entry in sorted(listed.items()):
             where = f"{a.kind}/{a.key}/{name}"
@@ -330,7 +338,8 @@ class Lake:
                 out.append(f"{where}: {e}")
                 continue
             if not p.is_file():
-                out.append(f"{where}: missing")
+                if name not in absent:
+                    out.append(f"{where}: missing")
                 continue
             st = p.stat()
             stats.append((name, st.st_size, st.st_mtime_ns, st.st_ino))
@@ -348,6 +357,8 @@ class Lake:
         if not rehash and self._verified.get((a.kind, a.key)) == signature:
             return []
         for name, entry in sorted(listed.items()):
+            if name in absent and not (a.path / name).is_file():
+                continue
             if sha256_file(a.path / name) != entry["sha256"]:
                 out.append(f"{a.kind}/{a.key}/{name}: sha256 mismatch")
         if not out:
@@ -401,6 +412,8 @@ class Lake:
                 "metrics": writer.metrics,
                 "timing": writer.timing,
             }
+            if writer.provenance:
+                manifest["provenance"] = writer.provenance
             if (version := self._new_version()) is not None:
                 manifest["version"] = version
             (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")

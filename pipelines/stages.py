@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
+from lake.publish import is_published
 from lake.store import SCHEMA_VERSION, ArtifactWriter, Lake
 from lake.tensors import load_pt
 from lake.transitions import read_task, write_any
@@ -77,6 +78,7 @@ from .context import (
 from .errors import PipelineError
 from .policy_stages import stage_combo, stage_omrl, stage_ppo
 from .progress import Reporter
+from .provenance import provenance
 from .spec import OPTIONAL_SECTIONS, PipelineSpec
 
 __all__ = [  # the loaders that callers of the stages use too
@@ -826,7 +828,7 @@ def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcom
     if ctx.lake.exists(k.kind, k.key) and not force:
         return StageOutcome(stage, k.key, True, 0.0)
     upstream = ctx.upstream_digests(stage)  # fail early and clearly, before any work
-    t0, cpu0 = time.perf_counter(), time.process_time()
+    t0, cpu0, started = time.perf_counter(), time.process_time(), time.time()
     # one writer per key (lake.lease): a second run of this key waits, then finds it cached
     with ctx.lake.lease(k.kind, k.key, on_wait=ctx.reporter.log):
         if ctx.lake.exists(k.kind, k.key) and not force:
@@ -853,6 +855,7 @@ def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcom
                 # worker), else an upper bound. Kept with the timings: it varies run to run.
                 "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             }
+            w.provenance = provenance(ctx.device, started, ctx.spec.name)
     ctx.read.pop(f"{k.kind}/{k.key}", None)  # a forced redo replaced what was read before
     return StageOutcome(stage, k.key, False, time.perf_counter() - t0)
 
@@ -861,6 +864,12 @@ def make_context(lake: Lake, spec: PipelineSpec, reporter: Reporter) -> StageCon
     """The context every stage runs in (the CLI's stage commands, ``pldmm run``, the API and
     sweep workers all build it here). ``[pipeline] device`` is checked here, once for every
     stage and before any of them runs: a device this machine lacks is one line of bad input."""
+    if is_published(lake):
+        raise PipelineError(
+            f"{lake.root} is a published lake (its large payloads are left out): run stages in "
+            "a working lake, after `pldmm lake restore --from ... --lake LAKE` if you want its "
+            "artifacts there"
+        )
     try:
         runtime_device(spec.device)
     except DeviceError as e:

@@ -261,6 +261,7 @@ class UnitTask:
     key: str
     lake: str
     threads: int
+    command: str = ""  # the driver's command line, for each artifact's provenance
 
 
 def run_unit(task: UnitTask) -> dict:
@@ -273,9 +274,11 @@ def run_unit(task: UnitTask) -> dict:
     from lake.remote import open_lake
 
     from .progress import Reporter
+    from .provenance import set_command
     from .stages import make_context, run_stage
 
     torch.set_num_threads(task.threads)
+    set_command(task.command or None)
     spec = spec_from_dict(copy.deepcopy(task.doc))
     ctx = make_context(open_lake(task.lake), spec, Reporter(enabled=False))
     if ctx.keys[task.stage].key != task.key:  # the driver and the worker must agree
@@ -506,6 +509,9 @@ def run_sweep(
     Units whose artifact is committed count as ``cached``; a failed unit marks everything
     downstream of it ``blocked`` and the rest of the sweep goes on.
     """
+    from .provenance import current_command
+
+    command = current_command()
     units = units_of(sweep)
     state = SweepState(units)
     for key, u in units.items():
@@ -540,7 +546,9 @@ def run_sweep(
                 break
             if key in state.status or not ready(u):
                 continue
-            task = UnitTask(sweep.cells[u.cell].doc, u.stage, key, lake_uri, executor.threads)
+            task = UnitTask(
+                sweep.cells[u.cell].doc, u.stage, key, lake_uri, executor.threads, command
+            )
             running[executor.submit(task)] = key
             state.status[key] = "running"
             if on_event:

@@ -1,0 +1,102 @@
+"""`pldmm lake publish` and `pldmm lake restore`: the published results lake (docs/lake.md)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lake.publish import BUDGET_BYTES, Copied, PublishRule, is_published, open_published
+from lake.remote import open_lake
+from lake.store import Lake
+from pipelines.errors import PipelineError
+from pipelines.evidence import publish_targets, restore_targets
+
+from .common import DEFAULT_LAKE, LakeOpt, guarded, lake_app
+
+Targets = Annotated[
+    list[str] | None,
+    typer.Argument(help="Artifact keys (or unique prefixes), pipeline files or sweep files."),
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document.")]
+
+
+def folder_bytes(root: Path) -> int:
+    """Bytes of every plain file under ``root`` (symlinks not followed)."""
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and not p.is_symlink())
+
+
+def _report(done: list[Copied], as_json: bool, extra: dict) -> None:
+    rows = [
+        {"kind": c.kind, "key": c.key, "status": c.status, "bytes": c.bytes,
+         "left_out": list(c.left_out), **({"why": c.why} if c.why else {})}
+        for c in done
+    ]  # fmt: skip
+    if as_json:
+        sys.stdout.write(json.dumps({"artifacts": rows, **extra}, indent=2) + "\n")
+        return
+    count = {s: sum(c.status == s for c in done) for s in ("copied", "present", "skipped")}
+    gone = sum(len(c.left_out) for c in done if c.status == "copied")
+    typer.echo(
+        f"{count['copied']} copied ({sum(c.bytes for c in done) / 1e6:.2f} MB, {gone} files "
+        f"left out by the size rule), {count['present']} already there, "
+        f"{count['skipped']} skipped (payload not published)"
+    )
+    for k, v in extra.items():
+        typer.echo(f"{k}: {v}")
+
+
+@lake_app.command("publish")
+@guarded
+def lake_publish(
+    targets: Targets = None,
+    lake: LakeOpt = DEFAULT_LAKE,
+    to: Annotated[Path, typer.Option("--to", help="The published lake, e.g. results.")] = Path(
+        "results"
+    ),
+    max_file_mb: Annotated[
+        float, typer.Option("--max-file-mb", help="Keep other files up to this size.")
+    ] = 2.0,
+    as_json: JsonOpt = False,
+) -> None:
+    """Copy what TARGETS name, and everything upstream, into the published lake --to: every
+    file the report and `pldmm metrics` read, other files up to --max-file-mb; the rest is
+    listed in the manifest as left out. Runs no stage."""
+    if max_file_mb < 0:
+        raise PipelineError("--max-file-mb must be >= 0")
+    src = open_lake(lake, create=False)
+    dst = open_published(to)
+    rule = PublishRule(max_file_bytes=int(max_file_mb * 1024 * 1024))
+    done = publish_targets(src, dst, list(targets or []), rule)
+    size = folder_bytes(dst.root)
+    _report(done, as_json, {"published_bytes": size, "budget_bytes": BUDGET_BYTES})
+    if size > BUDGET_BYTES:
+        typer.echo(
+            f"warning: {to} holds {size / 1e6:.1f} MB, over its budget of "
+            f"{BUDGET_BYTES / 1e6:.0f} MB (docs/lake.md, 'Published lakes')",
+            err=True,
+        )
+
+
+@lake_app.command("restore")
+@guarded
+def lake_restore(
+    targets: Targets = None,
+    source: Annotated[
+        Path, typer.Option("--from", help="The published lake to restore from.")
+    ] = Path("results"),
+    lake: LakeOpt = DEFAULT_LAKE,
+    as_json: JsonOpt = False,
+) -> None:
+    """Copy the complete artifacts of a published lake (all, or what TARGETS name) into the
+    working lake --lake, so that rerunning the same pipelines or sweeps resumes there."""
+    src = Lake(source, create=False)
+    if not is_published(src):
+        raise PipelineError(f"{str(source)!r} is not a published lake")
+    if "://" in lake:
+        raise PipelineError("restore writes a local working lake; --lake must be a folder")
+    done = restore_targets(src, Lake(lake), list(targets or []))
+    _report(done, as_json, {})

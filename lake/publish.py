@@ -1,0 +1,202 @@
+"""Published lakes: the evidence a repository keeps, and the way back to a working lake.
+
+A *published* lake (``results/`` in the repository) holds copies of a working lake's
+artifacts under the same kinds and keys, with the same manifests, so every digest, every
+upstream reference and ``pldmm lake verify`` mean what they mean in the lake they came from.
+It differs in two ways:
+
+* **Bulky payloads are left out by a declared rule** (:class:`PublishRule`): a file is kept
+  when it is one that the report or ``pldmm metrics`` read (:data:`ALWAYS`: JSON documents,
+  the per-step error arrays ``errors/*.npz``, the latents ``latents.pt``), or when it is at
+  most ``max_file_bytes`` (2 MiB by default: small models and small datasets stay, so that a
+  later stage on another machine can reuse them). Every other file is listed in the manifest's
+  ``published.left_out``; its entry in ``files`` keeps its size and sha256, so the manifest's
+  digest is the source's. ``verify`` reports such files as *not published*, never as corrupt.
+* **No stage runs on it**: its marker says ``"published": true`` and the pipelines refuse it
+  (a stage would find a dataset without its transitions). :func:`restore` copies its
+  *complete* artifacts into a working lake, where a rerun of the same pipelines or sweep finds
+  them cached and does only what is missing.
+
+The lake layer knows nothing of stages: which artifacts to publish (a pipeline's, a sweep's,
+and everything upstream of them) is decided by the caller; :func:`closure` adds the upstream
+artifacts that a manifest names.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import shutil
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from .durable import TMP, fsync_tree, remove_tree, sha256_file, unique_name, write_bytes
+from .errors import LakeError, MissingArtifactError
+from .names import KEY, inside
+from .store import KINDS, MANIFEST, MARKER, SCHEMA_VERSION, Artifact, Lake
+from .store import not_published as left_out
+
+ALWAYS = ("*.json", "errors/*.npz", "latents.pt")  # what the report and `metrics` read
+MAX_FILE_BYTES = 2 * 1024 * 1024
+BUDGET_BYTES = 100 * 1024 * 1024  # the whole of results/ (tests/test_publish.py enforces it)
+
+
+@dataclass(frozen=True)
+class PublishRule:
+    """Which files of an artifact a published lake holds (module doc)."""
+
+    max_file_bytes: int = MAX_FILE_BYTES
+    always: tuple[str, ...] = ALWAYS
+
+    def keeps(self, name: str, entry: dict) -> bool:
+        if any(fnmatch.fnmatchcase(name, pattern) for pattern in self.always):
+            return True
+        return int(entry.get("bytes", 0)) <= self.max_file_bytes
+
+    def to_dict(self) -> dict:
+        return {"max_file_bytes": self.max_file_bytes, "always": list(self.always)}
+
+
+def is_published(lake: Lake) -> bool:
+    """Whether ``lake`` is a published lake (its marker says so)."""
+    try:
+        info = json.loads((lake.root / MARKER).read_text())
+    except (OSError, ValueError):
+        return False
+    return bool(isinstance(info, dict) and info.get("published"))
+
+
+def open_published(root) -> Lake:
+    """The published lake at ``root``; a missing or empty folder becomes one. A working lake
+    with artifacts is refused (publishing into it would leave partial artifacts where stages
+    read)."""
+    lake = Lake(root)
+    if not is_published(lake):
+        if lake.list(fetch=False):
+            raise LakeError(
+                f"{str(root)!r} is a working lake, not a published one; publish into a new "
+                "folder (or into results/), or copy whole artifacts with `pldmm lake restore`"
+            )
+        doc = {"schema_version": SCHEMA_VERSION, "published": True}
+        write_bytes(lake.root / MARKER, (json.dumps(doc) + "\n").encode())
+    return lake
+
+
+def closure(lake: Lake, artifacts: Iterable[Artifact]) -> list[Artifact]:
+    """``artifacts`` and every artifact upstream of them that ``lake`` holds, upstream first."""
+    seen: dict[str, Artifact] = {}
+    order: list[Artifact] = []
+
+    def visit(a: Artifact) -> None:
+        ref = f"{a.kind}/{a.key}"
+        if ref in seen:
+            return
+        seen[ref] = a
+        for up in sorted(a.manifest.get("upstream_manifests", {})):
+            kind, _, key = up.partition("/")
+            if kind not in KINDS or not KEY.fullmatch(key):
+                raise LakeError(f"{ref}: bad upstream reference {up!r}")
+            try:
+                visit(lake.get(kind, key))
+            except MissingArtifactError:
+                continue  # made from an artifact this lake no longer holds: publish the rest
+        order.append(a)
+
+    for a in artifacts:
+        visit(a)
+    return order
+
+
+@dataclass(frozen=True)
+class Copied:
+    """What :func:`publish` or :func:`restore` did with one artifact."""
+
+    kind: str
+    key: str
+    status: str  # "copied" | "present" | "skipped"
+    bytes: int
+    left_out: tuple[str, ...] = ()
+    why: str = ""
+
+
+def _copy(src: Artifact, dst: Lake, keep, note: dict | None) -> Copied:
+    """Copy ``src`` into ``dst`` under its own kind and key: the files ``keep`` accepts, each
+    re-hashed against the manifest while copied, then the manifest, then one rename (the
+    commit protocol of :class:`~lake.store.Lake`)."""
+    final = dst.path(src.kind, src.key)
+    with dst.lease(src.kind, src.key):
+        if dst.exists(src.kind, src.key):
+            held = dst.get(src.kind, src.key)
+            if held.digest != src.digest:
+                raise LakeError(
+                    f"{src.kind}/{src.key} is already in {dst.root} as a different artifact "
+                    "(another manifest under the same key); nothing was copied"
+                )
+            return Copied(src.kind, src.key, "present", 0, tuple(left_out(held.manifest)))
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.parent / unique_name(TMP, src.key)
+        tmp.mkdir()
+        try:
+            out, size = [], 0
+            for name, entry in sorted(src.manifest["files"].items()):
+                source = inside(src.path, name)
+                if not source.is_file() or not keep(name, entry):
+                    out.append(name)
+                    continue
+                target = inside(tmp, name)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(source, target)
+                if sha256_file(target) != entry["sha256"]:
+                    raise LakeError(f"{src.kind}/{src.key}/{name} changed while it was copied")
+                size += entry["bytes"]
+            manifest = dict(src.manifest)
+            manifest.pop("published", None)
+            if out:
+                manifest["published"] = {"left_out": out, **(note or {})}
+            elif note:
+                manifest["published"] = {"left_out": [], **note}
+            (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+            fsync_tree(tmp)
+            dst._publish(src.kind, src.key, tmp, replace=False)
+        except BaseException:
+            remove_tree(tmp)
+            raise
+    return Copied(src.kind, src.key, "copied", size, tuple(out))
+
+
+def publish(
+    src: Lake, dst: Lake, artifacts: Iterable[Artifact], rule: PublishRule | None = None
+) -> list[Copied]:
+    """Copy ``artifacts`` and everything upstream of them from ``src`` into the published
+    lake ``dst`` (:func:`open_published`) under ``rule``; each source artifact is read with
+    :meth:`Lake.get` (its files checked first)."""
+    if not is_published(dst):
+        raise LakeError(f"{dst.root} is not a published lake (open it with open_published)")
+    rule = rule or PublishRule()
+    note = {
+        "rule": rule.to_dict(),
+        "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    found = closure(src, [src.get(a.kind, a.key) for a in artifacts])
+    return [_copy(a, dst, rule.keeps, note) for a in found]
+
+
+def restore(src: Lake, dst: Lake, artifacts: Iterable[Artifact] | None = None) -> list[Copied]:
+    """Copy the complete artifacts of the published lake ``src`` (all, or ``artifacts`` and
+    their upstream) into the working lake ``dst``; a partial one (payload left out) is
+    skipped, and the stage that made it will make it again where it is needed."""
+    if is_published(dst):
+        raise LakeError(f"{dst.root} is a published lake: restore into a working lake")
+    chosen = src.list() if artifacts is None else closure(src, artifacts)
+    out = []
+    for a in chosen:
+        art = src.get(a.kind, a.key)
+        if missing := left_out(art.manifest):
+            out.append(
+                Copied(a.kind, a.key, "skipped", 0, tuple(missing), "its payload was not published")
+            )
+            continue
+        copied = _copy(art, dst, lambda name, entry: True, None)
+        out.append(copied)
+    return out
