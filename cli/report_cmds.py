@@ -8,13 +8,14 @@ from typing import Annotated
 import typer
 
 from lake.remote import open_lake
+from lake.union import read_lakes
 from pipelines.cache import plan
 from pipelines.errors import PipelineError
 from pipelines.report_render import build
 from pipelines.spec import load_spec
 from pipelines.sweep import load_sweep
 
-from .common import DEFAULT_LAKE, LakeOpt, app, guarded
+from .common import DEFAULT_LAKE, app, guarded
 
 
 def _keys(files: list[Path]) -> tuple[set[str], set[str]] | tuple[None, None]:
@@ -46,7 +47,15 @@ def report(
         list[Path] | None,
         typer.Argument(help="Pipeline or sweep files whose results to report (default: all)."),
     ] = None,
-    lake: LakeOpt = DEFAULT_LAKE,
+    lakes: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--lake",
+            envvar="PLDMM_LAKE",
+            help="Lake to read (repeatable: several lakes are read as one, a key held by "
+            "several counted once, the first named answering). Default ./lake-data.",
+        ),
+    ] = None,
     out_dir: Annotated[Path, typer.Option("--out", help="Folder to write the report into.")] = Path(
         "report"
     ),
@@ -62,7 +71,8 @@ def report(
     if bad:
         raise PipelineError(f"--format {bad[0]!r} is not one of html, md")
     evals, datasets = _keys(files or [])
-    rep = build(open_lake(lake, create=False), out_dir, evals, datasets, formats)
+    opened = [open_lake(uri, create=False) for uri in (lakes or [DEFAULT_LAKE])]
+    rep = build(read_lakes(opened), out_dir, evals, datasets, formats)
     n = rep.counts
     typer.echo(
         f"report: {out_dir} ({rep.rows} numbers, {len(rep.figures)} figures; cells within "

@@ -4,8 +4,8 @@ The report only *reads*: the evaluate artifacts (and the train, adapt, collect, 
 artifacts they name) of a lake; it never runs a stage. :func:`gather` turns them into one
 long-form table (:data:`COLUMNS`: one row per setting × data × method × variant × test task ×
 metric × seed); :func:`paper_tables` aggregates it over seeds and sets each cell beside the
-paper's (``pldmm_offline.paper``); :func:`claims` decides the paper's claims C1–C7 from the same
-numbers. :mod:`pipelines.report_render` writes the files.
+paper's (``pldmm_offline.paper``); :mod:`pipelines.claims` decides the paper's claims from the
+same numbers by the protocol's rule. :mod:`pipelines.report_render` writes the files.
 
 Choices the paper leaves open, made here:
 
@@ -39,7 +39,6 @@ import json
 import math
 import statistics
 from collections import defaultdict
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from lake.errors import LakeError, MissingArtifactError
@@ -279,6 +278,7 @@ class Value:
     mean: float
     std: float
     seeds: int
+    keys: tuple[tuple[int | None, str], ...] = ()  # (seed, evaluate key) behind the value
 
 
 def _finite(x) -> bool:
@@ -305,14 +305,16 @@ def aggregate(rows: list[dict]) -> dict[tuple, Value]:
         groups[key].append(r)
     out = {}
     for key, rs in groups.items():
-        means = [r["mean"] for r in rs if _finite(r["mean"])]
+        used = [r for r in rs if _finite(r["mean"])]
+        means = [r["mean"] for r in used]
         if not means:
             continue
+        behind = tuple(sorted(((r["seed"], r["key"]) for r in used), key=str))
         if len(means) > 1:
-            out[key] = Value(statistics.fmean(means), statistics.stdev(means), len(means))
+            out[key] = Value(statistics.fmean(means), statistics.stdev(means), len(means), behind)
         else:
-            std = rs[0]["std"] if _finite(rs[0]["std"]) else 0.0
-            out[key] = Value(means[0], float(std), 1)
+            std = used[0]["std"] if _finite(used[0]["std"]) else 0.0
+            out[key] = Value(means[0], float(std), 1, behind)
     return out
 
 
@@ -400,7 +402,8 @@ def _mean_over(agg: dict[tuple, Value], match) -> Value | None:
         return None
     means = [v.mean for v in vals]
     std = statistics.stdev(means) if len(means) > 1 else vals[0].std
-    return Value(statistics.fmean(means), std, min(v.seeds for v in vals))
+    keys = tuple(sorted({k for v in vals for k in v.keys}, key=str))
+    return Value(statistics.fmean(means), std, min(v.seeds for v in vals), keys)
 
 
 def _first_metric(agg: dict[tuple, Value], metric: str, match) -> Value | None:
@@ -510,93 +513,37 @@ def summary(tables: list[PaperTable]) -> dict[str, int]:
     return counts
 
 
-# ----- the paper's claims -----------------------------------------------------------------
-@dataclass(frozen=True)
-class Claim:
-    code: str
-    text: str
-    status: str  # "holds" | "does not hold" | "not run"
-    evidence: str
-
-
-def _paired(agg: dict[tuple, Value], metric: str, a: str, b: str, variant: str = "",
-            filt=lambda k: True) -> list[tuple[float, float]]:  # fmt: skip
-    """(a, b) means on every (setting, data, task) where both were measured."""
-    out = []
-    for k, v in agg.items():
-        if k[2] == a and k[3] == variant and k[5] == metric and filt(k):
-            other = agg.get((k[0], k[1], b, variant, k[4], k[5]))
-            if other is not None:
-                out.append((v.mean, other.mean))
-    return out
-
-
-def _share(pairs: list[tuple[float, float]], lower_is_better: bool) -> float:
-    wins = sum((x < y) if lower_is_better else (x > y) for x, y in pairs)
-    return wins / len(pairs)
-
-
-def claims(rows: list[dict], latent_sets: Sequence[LatentSet] = ()) -> list[Claim]:
-    """C1-C7 of the paper, each decided on the cells where both sides were measured: a claim
-    holds when it is true in at least half of them (C7: when a latent's nearest other latent
-    belongs to its own task for at least 80 % of the latents, chance being ~(K-1)/(N-1))."""
-    agg = aggregate(rows)
-    out_of_range = {(r["setting"], r["dynamic_index"] if r["dynamic_index"] is not None
-                     else r["task_id"]) for r in rows if not r["in_range"]}  # fmt: skip
-
-    def decide(code, text, pairs, lower, what):
-        if not pairs:
-            return Claim(code, text, "not run", f"no cell has both {what}")
-        share = _share(pairs, lower)
-        status = "holds" if share >= 0.5 else "does not hold"
-        return Claim(code, text, status, f"{share:.0%} of {len(pairs)} cells ({what})")
-
-    out = []
-    c1 = []
-    for base in ("vanilla_cadm", "pets_cadm", "persim", "persim_m"):
-        c1 += _paired(agg, "prediction_error", "pldmm", base,
-                      filt=lambda k: (k[0], k[4]) in out_of_range)  # fmt: skip
-    out.append(decide("C1", "PLDMM predicts unseen dynamics better than CaDM and PerSim", c1,
-                      True, "PLDMM and a baseline, out of range, prediction error"))  # fmt: skip
-    c2 = _paired(agg, "prediction_error", "pldmm", "supervised",
-                 filt=lambda k: (k[0], k[4]) in out_of_range)  # fmt: skip
-    out.append(decide("C2", "Unsupervised task inference beats supervised out of range", c2,
-                      True, "PLDMM and supervised, out of range"))  # fmt: skip
-    c3 = _paired(agg, "prediction_error", "pldmm", "mlp")
-    out.append(decide("C3", "The transformer encoder beats the MLP encoder", c3, True,
-                      "PLDMM and PLDMM-MLP, prediction error"))  # fmt: skip
-    c4 = []
-    for k, v in agg.items():
-        if k[2] == "pldmm" and k[3] == "beta=0" and k[5] == "prediction_error":
-            other = agg.get((k[0], k[1], "pldmm", "", k[4], k[5]))
-            if other is not None:
-                c4.append((other.mean, v.mean))
-    out.append(decide("C4", "beta > 0 (L_meta) lowers the prediction error", c4, True,
-                      "beta = 0.4 and beta = 0"))  # fmt: skip
-    c5 = [(a, b) for a, b in _paired(agg, "return", "pldmm_ppo", "pldmm")]
-    if c5:
-        close = sum(abs(a - b) <= 0.1 * max(abs(b), 1.0) for a, b in c5) / len(c5)
-        out.append(Claim("C5", "PLDMM + PPO returns about as much as PLDMM with MPC",
-                         "holds" if close >= 0.5 else "does not hold",
-                         f"{close:.0%} of {len(c5)} cells within 10 %"))  # fmt: skip
+# ----- provenance -----------------------------------------------------------------------
+def provenance_line(run: Run) -> str:
+    """Where a run's numbers came from, in one line (the report's per-cell note): the evaluate
+    artifact, its commit, command and machine, and the wall and CPU seconds of its evaluate
+    and train stages (pipelines.provenance)."""
+    m = run.evaluate.manifest
+    parts = [f"evals/{run.evaluate.key}", f"created {m.get('created', '?')}"]
+    prov = m.get("provenance")
+    if not isinstance(prov, dict):
+        parts.append("no provenance recorded (made before the lake recorded it)")
     else:
-        out.append(Claim("C5", "PLDMM + PPO returns about as much as PLDMM with MPC", "not run",
-                         "no cell has both PLDMM + PPO and MPC returns"))  # fmt: skip
-    c6 = []
-    for base in ("focal", "macaw", "merpo"):
-        c6 += _paired(agg, "return", "pldmm_combo", base)
-    out.append(decide("C6", "PLDMM + COMBO beats FOCAL, MACAW and MerPO", c6, False,
-                      "PLDMM + COMBO and an offline meta-RL baseline"))  # fmt: skip
-    text = "Latents cluster by task"
-    scored = [ls for ls in latent_sets if len(set(ls.labels)) > 1]
-    if not scored:
-        out.append(Claim("C7", text, "not run", "no adapt artifact with two or more tasks"))
-    else:
-        rate = statistics.fmean(ls.same_task_neighbour() for ls in scored)
-        status = "holds" if rate >= 0.8 else "does not hold"
-        out.append(Claim("C7", text, status, f"nearest neighbour of the same task for "
-                         f"{rate:.0%} of the test latents ({len(scored)} runs)"))  # fmt: skip
-    return out
+        proj, mach = prov.get("project") or {}, prov.get("machine") or {}
+        commit = proj.get("commit")
+        code = f"commit {commit[:12]}" if isinstance(commit, str) else "no git commit"
+        code += " with local changes" if proj.get("dirty") else ""
+        code += f", source {str(proj.get('source_digest', ''))[:12]}"
+        parts += [
+            code,
+            f"command: {prov.get('command', '?')}",
+            f"pipeline {prov.get('pipeline', '?')}",
+            f"{mach.get('cpus', '?')} CPUs ({mach.get('cpu', '?')}), torch "
+            f"{mach.get('torch', '?')}, {mach.get('device_name', '?')}",
+        ]
+    for what, art in (("evaluate", run.evaluate), ("train", run.train)):
+        t = (art.manifest.get("timing") or {}) if art is not None else {}
+        if _finite(t.get("seconds")):
+            cpu = t.get("cpu_seconds")
+            parts.append(f"{what} {t['seconds']:.4g} s wall" +
+                         (f", {cpu:.4g} CPU-s" if _finite(cpu) else "") +
+                         (" (resumed)" if t.get("partial") else ""))  # fmt: skip
+    return " · ".join(parts)
 
 
 # ----- latents ----------------------------------------------------------------------------
@@ -621,7 +568,7 @@ class LatentSet:
         return float((labels[nearest] == labels).mean())
 
 
-def latent_sets(lake: Lake, found: list[Run]) -> list[LatentSet]:
+def latent_sets(lake: Lake | None, found: list[Run]) -> list[LatentSet]:
     """The latents each run's adapt artifact fixed (methods with a latent per member only)."""
     import torch
 

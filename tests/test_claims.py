@@ -1,0 +1,184 @@
+"""The claims rule (pipelines/claims.py) and the claims protocol (pipelines/sweeps/claims.toml)."""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli.app import app
+from lake.store import Lake
+from pipelines.claims import Comparison, decide, interval, verdict
+from pipelines.report_render import build
+from pipelines.sweep import load_sweep
+
+runner = CliRunner()
+REPO = Path(__file__).resolve().parent.parent
+
+
+# ----- the rule -----------------------------------------------------------------------------
+def test_the_rule_gives_holds_fails_and_inconclusive_on_seed_sets_built_for_each():
+    assert verdict([-0.30, -0.25, -0.35], 0.0, below=True) == "holds"
+    assert verdict([0.30, 0.25, 0.35], 0.0, below=True) == "fails"
+    assert verdict([-0.5, 0.4, -0.1], 0.0, below=True) == "inconclusive"
+    assert verdict([0.30, 0.25, 0.35], 0.0, below=False) == "holds"
+    assert verdict([-0.3, -0.28, -0.32], -0.1, below=False) == "fails"  # C5's margin
+    assert verdict([-0.05, 0.0, 0.02], -0.1, below=False) == "holds"
+    # one run is never enough, however large the effect
+    assert verdict([-5.0], 0.0, below=True) == "inconclusive"
+    assert verdict([], 0.0, below=True) == "not run"
+
+
+def test_the_interval_is_students_t_over_the_seeds():
+    lo, hi = interval([1.0, 2.0, 3.0])
+    # mean 2, sd 1, n 3: t(0.975, 2) = 4.303
+    assert lo == pytest.approx(2 - 4.3027 / 3**0.5, abs=1e-3)
+    assert hi == pytest.approx(2 + 4.3027 / 3**0.5, abs=1e-3)
+    assert interval([1.0]) is None
+
+
+def _rows(method: str, errors: dict[int, list[float]], variant: str = "") -> list[dict]:
+    """Long-form rows (pipelines.report.COLUMNS) of one method: per seed, five test tasks'
+    errors; tasks 1 and 5 out of range (as CartPole(force)'s forces 3 and 18)."""
+    out = []
+    for seed, errs in errors.items():
+        for i, e in enumerate(errs, start=1):
+            for metric in ("prediction_error_reading", "prediction_error"):
+                out.append({
+                    "setting": "cartpole_force", "data": "eps20", "method": method,
+                    "variant": variant, "task_id": f"test-{i:02d}", "dynamic_index": i,
+                    "param": float(i), "in_range": i not in (1, 5), "metric": metric,
+                    "mean": e, "std": 0.0, "seed": seed, "key": f"k{seed}{method}",
+                    "episodes": 200, "created": "2026-01-01T00:00:00Z",
+                })  # fmt: skip
+    return out
+
+
+def _claim(results, code):
+    return next(c for c in results if c.code == code)
+
+
+def test_claims_are_decided_from_paired_seeds_by_the_rule():
+    better = {s: [0.1 * (1 + 0.1 * s)] * 5 for s in range(3)}
+    worse = {s: [1.0 * (1 + 0.05 * s)] * 5 for s in range(3)}
+    rows = _rows("pldmm", better) + _rows("vanilla_cadm", worse)
+    c1 = _claim(decide(rows), "C1")
+    errors = [c for c in c1.comparisons if "Vanilla" in c.label]
+    assert {c.verdict for c in errors} == {"holds"}
+    assert all(c.n == 3 and c.mean < 0 for c in errors)
+    assert errors[0].accumulated is not None and errors[0].accumulated.verdict == "holds"
+    # the baselines never run stay "not run", so C1 as a whole is not yet decided
+    assert c1.verdict == "inconclusive"
+    # PLDMM worse than supervised out of range in every seed: C2 fails
+    rows = _rows("pldmm", worse) + _rows("supervised", better) + _rows("onehot", worse)
+    c2 = _claim(decide(rows), "C2")
+    assert [c.verdict for c in c2.comparisons] == ["fails", "inconclusive"]
+    assert c2.verdict == "fails"
+
+
+def test_a_seed_missing_a_task_of_the_group_is_left_out():
+    pl = _rows("pldmm", {0: [0.1] * 5, 1: [0.1] * 5, 2: [0.1] * 5})
+    other = _rows("mlp", {0: [1.0] * 5, 1: [1.0] * 5, 2: [1.0] * 5})
+    other = [r for r in other if not (r["seed"] == 2 and r["dynamic_index"] == 5)]
+    c3 = _claim(decide(pl + other), "C3")
+    out = next(c for c in c3.comparisons if c.label.endswith("out of range") and "MLP" in c.label)
+    inr = next(c for c in c3.comparisons if c.label.endswith(", in range") and "MLP" in c.label)
+    assert out.seeds == (0, 1) and inr.seeds == (0, 1, 2)
+
+
+def test_a_claim_holds_only_when_every_comparison_holds():
+    yes = Comparison("a", "s", (0, 1, 2), (-1.0, -1.1, -0.9), 0.0, True)
+    unsure = Comparison("b", "s", (0, 1, 2), (-1.0, 1.1, -0.9), 0.0, True)
+    from pipelines.claims import ClaimResult
+
+    assert ClaimResult("C", "x", "t", (yes, yes)).verdict == "holds"
+    assert ClaimResult("C", "x", "t", (yes, unsure)).verdict == "inconclusive"
+    assert ClaimResult("C", "x", "t", ()).verdict == "not run"
+
+
+# ----- the protocol -------------------------------------------------------------------------
+def _protocol_cells() -> set[tuple[str, str, int]]:
+    """(setting, the other axis values, seed) of every cell the protocol document lists."""
+    text = (REPO / "docs" / "claims-protocol.md").read_text()
+    section = text.split("## The cells", 1)[1].split("\n## ", 1)[0]
+    out = set()
+    for line in section.splitlines():
+        m = re.match(r"\| (\d+) \| [^|]* \| (\w+) \| (.*) \| (\d+)–(\d+) \| (\d+) \|$", line)
+        if not m:
+            continue
+        setting, values, lo, hi, count = m[2], m[3].replace("\\|", "\x00"), m[4], m[5], m[6]
+        axes = [] if values.strip() == "—" else values.split("; ")
+        combos: list[list[str]] = [[]]
+        for axis in axes:
+            name, alts = axis.split("=", 1)
+            combos = [c + [f"{name}={v}"] for c in combos for v in alts.split("\x00")]
+        cells = {(setting, ",".join(c), s) for c in combos for s in range(int(lo), int(hi) + 1)}
+        assert len(cells) == int(count), line
+        out |= cells
+    return out
+
+
+def test_claims_toml_expands_to_the_cells_the_protocol_lists():
+    sweep = load_sweep(REPO / "pipelines" / "sweeps" / "claims.toml")
+    found = set()
+    for c in sweep.cells:
+        values = dict(c.values)
+        setting, seed = values.pop("setting"), values.pop("seed")
+        rest = ",".join(
+            f"{k}={v if isinstance(v, str) else _toml_value(v)}" for k, v in values.items()
+        )
+        found.add((setting, rest, seed))
+    assert found == _protocol_cells()
+    assert len(sweep.cells) == 45
+
+
+def _toml_value(v) -> str:
+    import json
+
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    return json.dumps(v)
+
+
+def test_every_method_of_the_protocol_trains_at_the_same_steps_and_batch():
+    sweep = load_sweep(REPO / "pipelines" / "sweeps" / "claims.toml")
+    for c in sweep.cells:
+        b = c.spec.baselines
+        if b is not None:
+            assert b.steps == 0 and b.batch_size == 0, c.name  # [train]'s, for every method
+
+
+def test_the_smoke_protocol_runs_publishes_and_is_decided_from_the_published_lake(tmp_path):
+    sweep = REPO / "pipelines" / "sweeps" / "claims_smoke.toml"
+    work, results = tmp_path / "work", tmp_path / "results"
+    res = runner.invoke(app, ["sweep", "run", str(sweep), "--lake", str(work), "-q"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["lake", "publish", str(sweep), "--lake", str(work), "--to",
+                              str(results)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    shutil.rmtree(work)
+    res = runner.invoke(app, ["report", str(sweep), "--lake", str(results), "--out",
+                              str(tmp_path / "r"), "--format", "md"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    text = (tmp_path / "r" / "claims.md").read_text()
+    for code in ("C1", "C2", "C3", "C4", "C5", "C7", "C8"):
+        row = next(line for line in text.splitlines() if line.startswith(f"| {code} |"))
+        assert re.search(r"\*\*(holds|fails|inconclusive)\*\*", row), row
+    assert "| 2 | 0, 1 |" in text  # two seeds behind the comparisons
+
+
+def test_docs_claims_md_is_what_the_report_regenerates_from_results(tmp_path):
+    results = REPO / "results"
+    if not results.is_dir():
+        pytest.skip("no results/ in this checkout")
+    committed = (REPO / "docs" / "claims.md").read_text()
+    build(Lake(results, create=False), tmp_path, formats=("md",))
+    assert (tmp_path / "claims.md").read_text() == committed, (
+        "docs/claims.md is out of date: pldmm report --lake results --out R --format md, "
+        "then copy R/claims.md to docs/claims.md"
+    )

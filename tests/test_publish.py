@@ -1,0 +1,186 @@
+"""The published results lake: publish, verify, restore, provenance, the report from it alone."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from cli.app import app
+from cli.publish_cmds import folder_bytes
+from lake.publish import BUDGET_BYTES, PublishRule, is_published, open_published, publish
+from lake.store import MANIFEST, Lake, not_published
+from pipelines.cache import plan
+from pipelines.errors import PipelineError
+from pipelines.progress import Reporter
+from pipelines.runner import run_pipeline
+from pipelines.stages import make_context
+
+runner = CliRunner()
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _cli(*args: str):
+    return runner.invoke(app, list(args))
+
+
+@pytest.fixture
+def source(tiny_run, tmp_path) -> Path:
+    """A private copy of the tiny pipeline's lake (the session's stays untouched)."""
+    lake, _, _ = tiny_run
+    shutil.copytree(lake.root, tmp_path / "work")
+    return tmp_path / "work"
+
+
+def _pipeline_file(tmp_path: Path, doc: dict) -> Path:
+    lines = []
+    for section, table in doc.items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in table.items()]
+    path = tmp_path / "tiny.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _parquet_rows(folder: Path) -> list[tuple]:
+    t = pq.read_table(folder / "results.parquet").to_pylist()
+    return sorted((r["key"], r["method"], r["metric"], r["task_id"], r["mean"]) for r in t)
+
+
+def test_the_report_from_the_published_lake_alone_has_the_same_numbers(source, tmp_path, tiny_doc):
+    toml = _pipeline_file(tmp_path, tiny_doc)
+    before = _cli("report", "--lake", str(source), "--out", str(tmp_path / "r0"))
+    assert before.exit_code == 0, before.output
+    # a rule that leaves the datasets' transitions and the model out (files over 4 KB)
+    res = _cli("lake", "publish", str(toml), "--lake", str(source), "--to",
+               str(tmp_path / "results"), "--max-file-mb", "0.004")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    shutil.rmtree(source)
+    after = _cli("report", "--lake", str(tmp_path / "results"), "--out", str(tmp_path / "r1"))
+    assert after.exit_code == 0, after.output
+    assert _parquet_rows(tmp_path / "r1") == _parquet_rows(tmp_path / "r0")
+    assert (tmp_path / "r1" / "claims.md").read_text() == (
+        tmp_path / "r0" / "claims.md"
+    ).read_text()
+
+
+def test_verify_passes_reports_what_was_left_out_and_flags_a_flipped_byte(source, tmp_path):
+    src, dst = Lake(source), open_published(tmp_path / "results")
+    done = publish(src, dst, src.list("evals"), PublishRule(max_file_bytes=4096))
+    assert {c.status for c in done} == {"copied"}
+    partial = [a for a in dst.list() if not_published(a.manifest)]
+    assert partial, "the 4 KB rule leaves the datasets' transitions out"
+    for a in partial:  # the same manifest as the source's, so the same digest
+        assert a.digest == src.get(a.kind, a.key).digest
+        assert all(not (a.path / n).exists() for n in not_published(a.manifest))
+    res = _cli("lake", "verify", "--lake", str(dst.root))
+    assert res.exit_code == 0, res.output
+    assert "not published in full" in res.output and "problems" in res.output
+    # every file the report reads was kept
+    ev = dst.list("evals")[0]
+    assert not not_published(ev.manifest)
+    target = ev.path / "results.json"
+    data = bytearray(target.read_bytes())
+    data[3] ^= 0x01
+    target.write_bytes(bytes(data))
+    res = _cli("lake", "verify", "--lake", str(dst.root))
+    assert res.exit_code == 1
+    assert f"evals/{ev.key}/results.json: sha256 mismatch" in res.output
+
+
+def test_a_published_lake_runs_no_stage_and_restore_resumes_in_a_working_lake(
+    source, tmp_path, tiny_doc
+):
+    from pipelines.spec import spec_from_dict
+
+    src, dst = Lake(source), open_published(tmp_path / "results")
+    publish(src, dst, src.list(), PublishRule(max_file_bytes=4096))
+    spec = spec_from_dict(tiny_doc)
+    with pytest.raises(PipelineError, match="published lake"):
+        make_context(dst, spec, Reporter(enabled=False))
+    # a working lake is refused as a publishing target once it holds artifacts
+    with pytest.raises(Exception, match="working lake"):
+        open_published(source)
+    res = _cli("lake", "restore", "--from", str(dst.root), "--lake", str(tmp_path / "w"))
+    assert res.exit_code == 0, res.output
+    assert "skipped (payload not published)" in res.output
+    work = Lake(tmp_path / "w")
+    assert not is_published(work)
+    restored = {(a.kind, a.key) for a in work.list()}
+    complete = {(a.kind, a.key) for a in dst.list() if not not_published(a.manifest)}
+    assert restored == complete and restored
+    # the rerun remakes only what was not published in full, and keys and numbers agree
+    result = run_pipeline(spec, work, reporter=Reporter(enabled=False))
+    keys = plan(spec)
+    for stage, k in keys.items():
+        assert work.exists(k.kind, k.key), stage
+    redone = {s for s, o in result.stages.items() if not o.cached}
+    assert redone == {s for s, k in keys.items() if (k.kind, k.key) not in restored}
+    assert work.verify() == []
+
+
+def test_every_artifact_records_its_provenance(tiny_run):
+    lake, _, _ = tiny_run
+    for a in lake.list():
+        prov = a.manifest["provenance"]
+        assert len(prov["project"]["source_digest"]) == 64
+        if (REPO / ".git").exists():
+            assert len(prov["project"]["commit"]) == 40
+        assert prov["machine"]["cpus"] >= 1 and prov["machine"]["torch"]
+        assert prov["machine"]["device_name"] == "cpu"
+        assert prov["pipeline"] == "tiny" and prov["started"].endswith("Z")
+        assert "/" not in prov["command"].split(" ")[0]  # the program by its basename
+        assert a.manifest["timing"]["seconds"] >= 0
+
+
+def test_the_report_on_two_lakes_counts_a_key_once_and_shows_provenance(source, tmp_path):
+    src = Lake(source)
+    publish(src, open_published(tmp_path / "results"), src.list("evals"))
+    one = _cli("report", "--lake", str(source), "--out", str(tmp_path / "a"))
+    two = _cli("report", "--lake", str(tmp_path / "results"), "--lake", str(source), "--out",
+               str(tmp_path / "b"))  # fmt: skip
+    assert one.exit_code == 0 and two.exit_code == 0, two.output
+    assert _parquet_rows(tmp_path / "a") == _parquet_rows(tmp_path / "b")
+    page = (tmp_path / "b" / "index.html").read_text()
+    key = src.list("evals")[0].key
+    assert f"title='seed 0: evals/{key} · created" in page
+    assert "command: " in page
+    assert f"* evals/{key} · created" in (tmp_path / "b" / "report.md").read_text()
+
+
+def test_publish_refuses_a_different_artifact_under_a_published_key(source, tmp_path):
+    src, dst = Lake(source), open_published(tmp_path / "results")
+    ev = src.list("evals")[0]
+    publish(src, dst, [ev])
+    again = publish(src, dst, [ev])
+    assert {c.status for c in again} == {"present"}
+    manifest = json.loads((ev.path / MANIFEST).read_text())
+    manifest["metrics"]["results"][0]["param"] = 99.0  # not identity: the same digest
+    manifest["inputs"]["config"]["seed"] = 99  # identity: another artifact under the key
+    (ev.path / MANIFEST).write_text(json.dumps(manifest))
+    res = _cli("lake", "publish", ev.key, "--lake", str(source), "--to", str(dst.root))
+    assert res.exit_code == 2
+    assert "already in" in res.output and "different artifact" in res.output
+
+
+def test_the_size_budget_of_the_committed_results_lake():
+    """results/ (the published evidence in the repository) stays within its budget."""
+    results = REPO / "results"
+    if not results.is_dir():
+        pytest.skip("no results/ in this checkout")
+    assert is_published(Lake(results, create=False))
+    assert folder_bytes(results) <= BUDGET_BYTES
+
+
+def test_publish_warns_when_the_budget_is_exceeded(source, tmp_path, monkeypatch):
+    import cli.publish_cmds as cmds
+
+    monkeypatch.setattr(cmds, "BUDGET_BYTES", 1000)  # a budget the tiny lake exceeds
+    res = _cli("lake", "publish", Lake(source).list("evals")[0].key, "--lake", str(source),
+               "--to", str(tmp_path / "results"))  # fmt: skip
+    assert res.exit_code == 0
+    assert "over its budget" in res.output
