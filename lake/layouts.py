@@ -34,14 +34,36 @@ import h5py
 import numpy as np
 
 from .errors import LakeError
-from .trajectories import complete_columns
-from .transitions import check_hdf5
+from .limits import check_count
+from .names import plain
+from .trajectories import complete_columns, npy_rows
+from .transitions import check_hdf5, check_hdf5_rows
 
 LAYOUTS = ("rlkit", "corro", "d4rl")
 _TRJ = re.compile(r"^trj_evalsample(\d+)_step(\d+)\.npy$")
 _GOAL = re.compile(r"goal_(-?\d+(?:\.\d+)?(?:e-?\d+)?)$")
 
 TaskData = tuple[str, dict[str, np.ndarray], dict[str, float] | None]
+
+
+class _Rows:
+    """Rows of one dataset so far, checked against ``ROWS_PER_DATASET`` before each read."""
+
+    def __init__(self) -> None:
+        self.total = 0
+
+    def add(self, rows: int, where: str) -> None:
+        self.total += check_count("ROWS_PER_TASK", rows, f"{where}: rows")
+        check_count("ROWS_PER_DATASET", self.total, "rows of the dataset in all")
+
+
+def _npy_rows(path: Path) -> int:
+    """The rows ``path``'s header declares (capped), without loading it."""
+    try:
+        with open(path, "rb") as f:
+            return npy_rows(f, path.name)
+    except OSError as e:
+        raise LakeError(f"{path.name} is not a readable .npy file: {e}") from None
 
 
 def _load_npy(path: Path, allow_pickle: bool) -> np.ndarray:
@@ -60,10 +82,28 @@ def _load_npy(path: Path, allow_pickle: bool) -> np.ndarray:
 
 def _task_folder(root: Path, name: str) -> Path:
     folder = root / name
-    if "/" in name or name in (".", "..") or not folder.is_dir():
+    if "/" in name or name in (".", "..") or not (folder.is_dir() or folder.is_symlink()):
         known = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
         raise LakeError(f"no task folder {name!r} under {root} (found: {', '.join(known)})")
-    return folder
+    return plain(folder, root, "dir")
+
+
+def _discrete(action: np.ndarray, where: str) -> np.ndarray:
+    """Discrete actions stored as numbers -> int64, refused unless every one is a finite whole
+    number (``rint`` of a NaN is the int64 minimum; of 0.4 a silent 0)."""
+    action = np.asarray(action)
+    if action.dtype.kind in "iub":
+        return action.astype(np.int64)
+    if action.dtype.kind != "f":
+        raise LakeError(f"{where}: discrete actions must be numbers, got {action.dtype}")
+    whole = np.isfinite(action) & (np.rint(action) == action)
+    if not whole.all():
+        bad = action[~whole].reshape(-1)[0]
+        raise LakeError(
+            f"{where}: discrete actions must be whole numbers, found {bad!r} "
+            f"({int((~whole).sum())} such values)"
+        )
+    return action.astype(np.int64)
 
 
 def _rlkit_rows(trj: np.ndarray, obs_dim: int, action_dim: int, where: str) -> dict:
@@ -107,14 +147,17 @@ def read_rlkit(
     """``goal_idx*/trj_evalsample<n>_step<k>.npy`` task folders -> columns per task (one
     episode per file, files in (step, sample) order)."""
     out: list[TaskData] = []
+    rows = _Rows()
+    check_count("TASKS_PER_DATASET", len(names), "tasks")
     for name in names:
         folder = _task_folder(root, name)
         files = sorted(
-            (p for p in folder.iterdir() if _TRJ.match(p.name)),
+            (plain(p, root) for p in folder.iterdir() if _TRJ.match(p.name)),
             key=lambda p: tuple(int(g) for g in _TRJ.findall(p.name)[0][::-1]),
         )
         if not files:
             raise LakeError(f"{folder.name}: no trj_evalsample<n>_step<k>.npy files")
+        rows.add(sum(_npy_rows(p) for p in files), name)
         parts = []
         for e, path in enumerate(files):
             raw = _rlkit_rows(_load_npy(path, allow_pickle), obs_dim, action_dim, path.name)
@@ -126,7 +169,7 @@ def read_rlkit(
             parts.append(raw)
         raw = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         if discrete:
-            raw["action"] = np.rint(raw["action"]).astype(np.int64)
+            raw["action"] = _discrete(raw["action"], name)
         else:
             raw["action"] = raw["action"].astype(np.float32)
         out.append((name, complete_columns(raw, f"{name}"), None))
@@ -142,20 +185,27 @@ def read_corro(
     """One folder per task with ``obs/actions/rewards/next_obs/terminals.npy``; a folder name
     ending in ``goal_<value>`` gives a one-parameter family's value."""
     out = []
+    rows = _Rows()
+    check_count("TASKS_PER_DATASET", len(names), "tasks")
     for name in names:
         folder = _task_folder(root, name)
+        paths = {}
+        for field in (*CORRO_FIELDS, "terminals", "timeouts"):
+            path = folder / f"{field}.npy"
+            if path.exists() or path.is_symlink():
+                paths[field] = plain(path, root)
+            elif field != "timeouts":
+                raise LakeError(f"{name}: missing {field}.npy")
+        rows.add(max(_npy_rows(p) for p in paths.values()), name)
         raw = {}
         for field, column in {**CORRO_FIELDS, "terminals": "terminated"}.items():
-            path = folder / f"{field}.npy"
-            if not path.is_file():
-                raise LakeError(f"{name}: missing {field}.npy")
-            raw[column] = _load_npy(path, False)
-        if (folder / "timeouts.npy").is_file():
-            raw["truncated"] = _load_npy(folder / "timeouts.npy", False)
+            raw[column] = _load_npy(paths[field], False)
+        if "timeouts" in paths:
+            raw["truncated"] = _load_npy(paths["timeouts"], False)
         raw["reward"] = raw["reward"].reshape(-1)
         if discrete:
             raw["action"] = raw["action"].reshape(len(raw["action"]), -1)
-            raw["action"] = np.rint(raw["action"]).astype(np.int64)
+            raw["action"] = _discrete(raw["action"], name)
         match = _GOAL.search(name)
         found = {params[0]: float(match.group(1))} if match and len(params) == 1 else None
         out.append((name, complete_columns(raw, name), found))
@@ -168,16 +218,22 @@ D4RL_KEYS = {"observations": "obs", "actions": "action", "rewards": "reward"}
 def read_d4rl(root: Path, names: Sequence[str], params: Sequence[str]) -> list[TaskData]:
     """One D4RL-style HDF5 file per task; parameters from ``metadata/<param>`` or attributes."""
     out = []
+    rows = _Rows()
+    check_count("TASKS_PER_DATASET", len(names), "tasks")
     for name in names:
         path = root / name
-        if "/" in name or not path.is_file():
+        if "/" in name or name in (".", "..") or not (path.exists() or path.is_symlink()):
             raise LakeError(f"no HDF5 file {name!r} under {root}")
+        plain(path, root)
         try:
             with h5py.File(path, "r") as f:
                 check_hdf5(f, name)  # nothing mapped onto other files (lake.transitions)
                 missing = [k for k in (*D4RL_KEYS, "terminals", "timeouts") if k not in f]
                 if missing:
                     raise LakeError(f"{name}: missing D4RL keys {missing}")
+                check_hdf5_rows(f, (*D4RL_KEYS, "terminals", "timeouts"), name)
+                obs = f["observations"]
+                rows.add(len(obs) if isinstance(obs, h5py.Dataset) and obs.shape else 0, name)
                 raw = {col: f[key][()] for key, col in D4RL_KEYS.items()}
                 terminated = f["terminals"][()].astype(bool).reshape(-1)
                 timeouts = f["timeouts"][()].astype(bool).reshape(-1)

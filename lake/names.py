@@ -10,6 +10,7 @@ checked to stay there (:func:`inside`), symlinks included.
 from __future__ import annotations
 
 import re
+import stat
 from pathlib import Path
 
 from .errors import LakeError
@@ -76,3 +77,30 @@ def inside(folder: Path, name: str) -> Path:
             raise BadNameError(f"{name!r} is a symlink; an artifact holds plain files only")
         probe = probe.parent
     return path
+
+
+def plain(path: Path, root: Path, kind: str = "file") -> Path:
+    """``path`` (under ``root``, the folder the user named) if neither it nor any folder
+    between it and ``root`` is a symlink, and it is a regular file (``kind="file"``) or a
+    folder (``kind="dir"``). What an import reads must be the bytes in front of it: a symlink
+    can bring in any file of the machine, a FIFO or a device blocks or never ends."""
+    rel = path.relative_to(root) if path.is_relative_to(root) else Path(path.name)
+    probe = path
+    while True:
+        try:
+            mode = probe.lstat().st_mode
+        except FileNotFoundError:
+            raise BadNameError(f"{rel}: not found under {root}") from None
+        except OSError as e:
+            raise BadNameError(f"{rel}: cannot be read ({e.strerror or e})") from None
+        if stat.S_ISLNK(mode):
+            what = "" if probe == path else f" (through {probe.relative_to(root)})"
+            raise BadNameError(f"{rel} is a symlink{what}; an import reads plain files only")
+        if probe == path:
+            want = stat.S_ISDIR if kind == "dir" else stat.S_ISREG
+            if not want(mode):
+                expected = "a folder" if kind == "dir" else "a regular file"
+                raise BadNameError(f"{rel} is not {expected} (a device, FIFO or socket is refused)")
+        probe = probe.parent
+        if probe == root or probe == probe.parent or not probe.is_relative_to(root):
+            return path

@@ -20,14 +20,15 @@ from __future__ import annotations
 
 import zipfile
 from pathlib import Path
+from typing import IO
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from .errors import LakeError
+from .limits import check_count
 from .minari_io import read_dataset
-from .transitions import check_columns, from_table
+from .names import plain
+from .transitions import check_columns, from_table, parquet_rows, read_parquet_file
 
 NPZ_REQUIRED = ("obs", "action", "next_obs", "reward")
 ALIASES = {"terminals": "terminated", "timeouts": "truncated"}  # D4RL's names
@@ -81,9 +82,32 @@ def complete_columns(raw: dict[str, np.ndarray], where: str) -> dict[str, np.nda
     return check_columns(raw, where)
 
 
+def npy_rows(f: IO[bytes], where: str) -> int:
+    """The leading dimension an ``.npy`` stream declares in its header (read without loading
+    the array), checked against ``ROWS_PER_TASK``; the stream is left at its start."""
+    try:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape = np.lib.format.read_array_header_1_0(f)[0]
+        else:
+            shape = np.lib.format.read_array_header_2_0(f)[0]
+    except (ValueError, OSError, SyntaxError) as e:
+        raise LakeError(f"{where} is not a readable .npy array: {e}") from None
+    finally:
+        f.seek(0)
+    rows = int(shape[0]) if shape else 1
+    return check_count("ROWS_PER_TASK", rows, f"{where}: rows")
+
+
 def read_npz(path: Path) -> dict[str, np.ndarray]:
+    """An ``.npz`` archive: each member's row count is read from its header and capped before
+    any array is decompressed (a small archive can expand to any size)."""
     where = f"{path.name}"
     try:
+        with zipfile.ZipFile(path) as z:
+            for info in z.infolist():
+                with z.open(info) as member:
+                    npy_rows(member, f"{where}: {info.filename}")
         with np.load(path, allow_pickle=False) as archive:
             raw = {k: archive[k] for k in archive.files}
     except (OSError, ValueError, zipfile.BadZipFile) as e:
@@ -93,17 +117,19 @@ def read_npz(path: Path) -> dict[str, np.ndarray]:
 
 def read_parquet(path: Path) -> dict[str, np.ndarray]:
     """A Parquet file, or every ``*.parquet`` under a folder (in path order; episode ids are
-    offset per file so that files never share one)."""
-    files = sorted(path.rglob("*.parquet")) if path.is_dir() else [path]
+    offset per file so that files never share one). Symlinks and special files are refused,
+    rows are capped per file and in all (:mod:`lake.limits`) before each file is read."""
+    if path.is_dir():
+        files = sorted(plain(f, path) for f in path.rglob("*.parquet"))
+    else:
+        files = [path]  # the file the user named
     if not files:
         raise LakeError(f"no .parquet files under {path}")
-    parts, offset = [], 0
+    parts, offset, total = [], 0, 0
     for f in files:
-        try:
-            table = pq.read_table(f, partitioning=None)
-        except (OSError, pa.ArrowException) as e:
-            raise LakeError(f"{f.name} is unreadable: {e}") from None
-        cols = from_table(table, f.name)
+        total += parquet_rows(f, f.name)
+        check_count("ROWS_PER_DATASET", total, f"{path.name}: rows in all")
+        cols = from_table(read_parquet_file(f, f.name), f.name)
         cols["episode"] = cols["episode"] - cols["episode"].min() + offset
         offset = int(cols["episode"].max()) + 1
         parts.append(cols)

@@ -39,6 +39,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import LakeError
+from .limits import check_count, limit, loads_object
 from .names import check_task_id, inside
 
 COLUMNS = ("episode", "step", "obs", "action", "next_obs", "reward", "terminated", "truncated")
@@ -169,10 +170,24 @@ def _part(folder: Path, task_id: str, fmt: str) -> Path:
 def check_hdf5(f: h5py.File, where: str) -> None:
     """Refuse an HDF5 file whose data lives elsewhere: external links, external raw storage or
     virtual datasets can map a column onto any file of the reader's machine, whose bytes an
-    import would then copy into the lake."""
+    import would then copy into the lake. The walk is a loop over a stack, never recursive:
+    a group reached a second time (a hard-link cycle, or a group linked under two names) is
+    refused, and so is a file of more than ``HDF5_OBJECTS`` groups and datasets, or with a
+    dataset longer than ``ROWS_PER_TASK`` (:mod:`lake.limits`)."""
+    cap = limit("HDF5_OBJECTS")
 
-    def walk(group: h5py.Group, prefix: str) -> None:
+    def ident(group: h5py.Group) -> tuple[int, int]:
+        return group.id.fileno, h5py.h5o.get_info(group.id).addr
+
+    seen = {ident(f["/"])}
+    todo: list[tuple[h5py.Group, str]] = [(f, "")]
+    count = 0
+    while todo:
+        group, prefix = todo.pop()
         for name in group:
+            count += 1
+            if count > cap:
+                check_count("HDF5_OBJECTS", count, f"{where}: HDF5 objects")
             link = group.get(name, getlink=True)
             path = f"{prefix}/{name}"
             if isinstance(link, h5py.ExternalLink):
@@ -181,14 +196,51 @@ def check_hdf5(f: h5py.File, where: str) -> None:
                 raise LakeError(f"{where}: {path} is a soft link (refused)")
             obj = group[name]
             if isinstance(obj, h5py.Group):
-                walk(obj, path)
+                if ident(obj) in seen:
+                    raise LakeError(
+                        f"{where}: {path} links back to a group already seen (a hard-link "
+                        "cycle, refused)"
+                    )
+                seen.add(ident(obj))
+                todo.append((obj, path))
             elif isinstance(obj, h5py.Dataset):
                 if obj.is_virtual:
                     raise LakeError(f"{where}: {path} is a virtual dataset (refused)")
                 if obj.external:
                     raise LakeError(f"{where}: {path} uses external storage (refused)")
+                if obj.shape:  # from the shape alone: nothing is read
+                    check_count("ROWS_PER_TASK", int(obj.shape[0]), f"{where}: rows of {path}")
 
-    walk(f, "")
+
+def check_hdf5_rows(f: h5py.File, names, where: str) -> None:
+    """Refuse, from the shapes alone, columns longer than ``ROWS_PER_TASK`` (before any is
+    read)."""
+    for name in names:
+        obj = f.get(name)
+        if isinstance(obj, h5py.Dataset) and obj.shape:
+            check_count("ROWS_PER_TASK", int(obj.shape[0]), f"{where}: rows of {name!r}")
+
+
+def parquet_rows(path: Path, where: str) -> int:
+    """The row count a Parquet file's metadata declares, checked against ``ROWS_PER_TASK``
+    (nothing but the footer is read)."""
+    try:
+        rows = pq.ParquetFile(path).metadata.num_rows
+    except (OSError, pa.ArrowException) as e:
+        raise LakeError(f"{where} is unreadable: {e}") from None
+    return check_count("ROWS_PER_TASK", rows, f"{where}: rows")
+
+
+def read_parquet_file(path: Path, where: str) -> pa.Table:
+    """A Parquet file's table, its row count checked against ``ROWS_PER_TASK`` from the file's
+    metadata before any column is read; a damaged file is one :class:`LakeError` line."""
+    rows = parquet_rows(path, where)
+    try:
+        return pq.read_table(path, partitioning=None)
+    except MemoryError as e:  # pyarrow's ArrowMemoryError: the file decodes to more than fits
+        raise LakeError(f"{where} does not fit in memory ({rows:,} rows): {e}") from None
+    except (OSError, pa.ArrowException) as e:
+        raise LakeError(f"{where} is unreadable: {e}") from None
 
 
 def check_hdf5_path(path: Path, where: str) -> None:
@@ -223,16 +275,32 @@ def write_any(
     raise LakeError(f"unknown storage format {fmt!r} (known: {', '.join(FORMATS)})")
 
 
+def declared_rows(folder: Path, task_id: str) -> int:
+    """The rows one task's partition declares (Parquet metadata, HDF5 shapes), capped, without
+    reading a column; 0 if the task has no partition (:func:`read_task` then says so)."""
+    where = f"task {task_id!r}"
+    path = _part(folder, task_id, "parquet")
+    if path.is_file():
+        return parquet_rows(path, f"{path.name} of {where}")
+    path = _part(folder, task_id, "hdf5")
+    if path.is_file():
+        try:
+            with h5py.File(path, "r") as f:
+                check_hdf5(f, where)  # every dataset's rows capped, no loop, no link out
+                obs = f.get("obs")
+                return len(obs) if isinstance(obs, h5py.Dataset) and obs.shape else 0
+        except OSError as e:
+            raise LakeError(f"{path.name} of {where} is unreadable: {e}") from None
+    return 0
+
+
 def read_task(folder: Path, task_id: str) -> tuple[dict[str, np.ndarray], dict]:
     """One task's checked columns and its metadata, from Parquet or HDF5."""
     where = f"task {task_id!r}"
     path = _part(folder, task_id, "parquet")
     if path.is_file():
-        try:
-            table = pq.read_table(path)
-        except (OSError, pa.ArrowException) as e:
-            raise LakeError(f"{path.name} of task {task_id!r} is unreadable: {e}") from None
-        meta = json.loads((table.schema.metadata or {}).get(META_KEY, b"{}"))
+        table = read_parquet_file(path, f"{path.name} of task {task_id!r}")
+        meta = loads_object((table.schema.metadata or {}).get(META_KEY, b"{}"), f"{where} metadata")
         return from_table(table, where), meta
     path = _part(folder, task_id, "hdf5")
     if path.is_file():
@@ -242,8 +310,9 @@ def read_task(folder: Path, task_id: str) -> tuple[dict[str, np.ndarray], dict]:
                 missing = [c for c in COLUMNS if c not in f]
                 if missing:
                     raise LakeError(f"{where}: missing columns {missing}")
+                check_hdf5_rows(f, COLUMNS, where)
                 raw = {name: f[name][()] for name in COLUMNS}
-                meta = json.loads(f.attrs.get("pldmm", "{}"))
+                meta = loads_object(f.attrs.get("pldmm", "{}"), f"{where} metadata")
         except (OSError, ValueError, KeyError) as e:
             raise LakeError(f"{path.name} of task {task_id!r} is unreadable: {e}") from None
         return check_columns(raw, where), meta
