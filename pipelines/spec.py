@@ -19,6 +19,7 @@ import dataclasses
 import functools
 import json
 import os
+import re
 import tomllib
 import types
 import typing
@@ -28,6 +29,7 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 
+from lake.limits import LimitError, check_depth, limit
 from pldmm_offline.adaptation import AdaptConfig
 from pldmm_offline.behavior import (
     ALGORITHMS,
@@ -362,15 +364,52 @@ def _check_agent(family_name: str, algo: str, hyperparams: str) -> None:
         env.close()
 
 
+_NUMBER = re.compile(r"[0-9_.eE+-]+")  # the characters of a TOML decimal number
+
+
+def parse_toml(text: str, where: str) -> dict:
+    """A TOML document, or one :class:`PipelineError` line: malformed, nested deeper than
+    ``DOCUMENT_DEPTH`` (checked without recursion; a document too deep for the parser itself
+    is refused too), or holding an integer too long for Python to convert (:mod:`lake.limits`)."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise PipelineError(f"malformed {where}: {e}") from None
+    except RecursionError:
+        raise PipelineError(
+            f"{where} is nested too deeply to parse (the cap is {limit('DOCUMENT_DEPTH')} levels)"
+        ) from None
+    except ValueError as e:  # tomllib's int(): "Exceeds the limit (4300 digits) ..."
+        raise PipelineError(f"malformed {where}: {e}") from None
+    try:
+        check_depth(doc, where)
+    except LimitError as e:
+        raise PipelineError(str(e)) from None
+    return doc
+
+
 def parse_override(text: str) -> tuple[str, str, object]:
-    """``section.key=value`` -> (section, key, TOML-parsed value; a bare word is a string)."""
+    """``section.key=value`` -> (section, key, TOML-parsed value; a bare word is a string).
+
+    A number longer than ``NUMBER_CHARS`` characters and a value nested deeper than
+    ``DOCUMENT_DEPTH`` are refused (:mod:`lake.limits`)."""
     if "=" not in text or "." not in text.split("=", 1)[0]:
         raise PipelineError(f"bad --set {text!r}: expected section.key=value")
     lhs, raw = text.split("=", 1)
     section, key = lhs.strip().split(".", 1)
+    shown = text if len(text) <= 60 else text[:57] + "..."
+    cap = limit("NUMBER_CHARS")
+    for number in _NUMBER.findall(raw):  # the value, or one inside a list or table
+        if len(number) > cap and any(c.isdigit() for c in number):
+            raise PipelineError(
+                f"bad --set {shown!r}: a number of {len(number):,} characters (the cap is {cap}; "
+                "raise it with PLDMM_LIMIT_NUMBER_CHARS)"
+            )
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
+        value = parse_toml(f"v = {raw}", f"--set {shown!r}")["v"]
+    except PipelineError as e:
+        if "malformed" not in str(e):
+            raise
         value = raw
     return section, key, value
 
@@ -379,19 +418,22 @@ def load_spec(path: str | os.PathLike[str], overrides: typing.Sequence[str] = ()
     """Read and check a pipeline file; raise :class:`PipelineError` with one clear line."""
     path = Path(path)
     try:
-        doc = tomllib.loads(path.read_text())
+        text = path.read_text()
     except FileNotFoundError:
         raise PipelineError(f"pipeline file {str(path)!r} not found") from None
     except (OSError, UnicodeDecodeError) as e:
         raise PipelineError(f"cannot read pipeline file {str(path)!r}: {e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise PipelineError(f"malformed pipeline file {str(path)!r}: {e}") from None
+    doc = parse_toml(text, f"pipeline file {str(path)!r}")
     return spec_from_dict(doc, overrides, default_name=path.stem)
 
 
 def spec_from_dict(
     doc: dict, overrides: typing.Sequence[str] = (), default_name: str = "pipeline"
 ) -> PipelineSpec:
+    try:
+        check_depth(doc, "the pipeline")
+    except LimitError as e:
+        raise PipelineError(str(e)) from None
     doc = {k: dict(v) if isinstance(v, dict) else v for k, v in doc.items()}
     for text in overrides:
         section, key, value = parse_override(text)

@@ -53,6 +53,7 @@ import copy
 import dataclasses
 import itertools
 import json
+import math
 import os
 import time
 import tomllib
@@ -60,6 +61,8 @@ import typing
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from lake.limits import limit
 
 from .cache import OMRL_CODES, STAGES, StageKey, plan
 from .errors import PipelineError
@@ -189,10 +192,19 @@ def load_sweep(path: str | Path) -> Sweep:
     if not isinstance(listed, list) or not all(isinstance(c, dict) for c in listed):
         raise PipelineError("[[cells]] must be an array of tables")
     combos: list[dict] = []
-    for grid in ([axes] if axes else []) + grids:
+    count, cap = len(listed), limit("SWEEP_CELLS")
+    for grid in [*([axes] if axes else []), *grids, {}]:  # {}: the listed cells alone
         for axis, values in grid.items():
             if not isinstance(values, list) or not values:
                 raise PipelineError(f"axis {axis!r} must be a non-empty list of values")
+        count += math.prod(len(values) for values in grid.values()) if grid else 0
+        if count > cap:  # counted before a single cell is built
+            raise PipelineError(
+                f"sweep {str(path)!r} has {count:,} cells or more, over the cap of {cap:,} "
+                "(sweep cells; raise it with PLDMM_LIMIT_SWEEP_CELLS)"
+            )
+        if not grid:
+            continue
         combos += [dict(zip(grid, vs)) for vs in itertools.product(*grid.values())]
     combos += [dict(c) for c in listed]
     if not combos:
