@@ -7,7 +7,8 @@ Conventions to mind:
 * Dataset ids must read ``(namespace/)name-vN``; an id without its version is refused here with
   a clear message (minari's own parser fails on it with a TypeError).
 * A failed ``create_dataset_from_buffers`` can leave a folder behind that breaks later listings,
-  so datasets are created in a staging root beside the target and moved into place when whole.
+  so the datasets of one export are all created in a staging root beside the targets and
+  moved into place only when every one is whole (:func:`export_datasets`).
 * Task parameters and provenance travel as JSON in the dataset metadata under ``pldmm``; the
   env spec (entry point and keyword arguments) lets ``recover_environment()`` rebuild the task.
 """
@@ -15,20 +16,23 @@ Conventions to mind:
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import re
 import shutil
-import uuid
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.envs.registration import EnvSpec
 
+from .durable import fsync_path, fsync_tree, remove_tree, unique_name
 from .errors import LakeError
-from .names import check_relative_id
+from .limits import check_count, loads_json, loads_object, read_json
+from .names import check_relative_id, plain
 from .transitions import check_columns, check_hdf5_path
 
 _ID = re.compile(r"^(?:(?P<ns>[-_\w][-_\w/]*[-_\w]+)/)?(?P<name>[-_.\w]+?)-v(?P<version>\d+)$")
@@ -78,68 +82,153 @@ def episode_buffers(cols: dict[str, np.ndarray]) -> list:
     return out
 
 
-def export_task(
-    cols: dict[str, np.ndarray],
-    metadata: dict,
-    dataset_id: str,
-    env_spec: EnvSpec,
-    root: Path,
-    data_format: str = "hdf5",
-) -> Path:
-    """Write one task's transitions as the Minari dataset ``dataset_id`` under the root ``root``."""
+@dataclass(frozen=True)
+class ExportItem:
+    """One task to write as the Minari dataset ``dataset_id``; ``metadata`` (JSON) goes under
+    the dataset's ``pldmm`` entry and must name the export's ``source`` (see
+    :func:`export_datasets`)."""
+
+    cols: dict[str, np.ndarray]
+    metadata: dict
+    dataset_id: str
+    env_spec: EnvSpec
+
+
+STAGING = ".pldmm-staging-"
+LOCK = ".pldmm-export.lock"  # hidden names: minari's listings skip them
+
+
+def _exported_by(target: Path, source: str) -> bool:
+    """Whether the dataset at ``target`` was written by an export of ``source``."""
+    try:
+        info = read_json(target / "data" / "metadata.json", f"{target.name}: metadata.json")
+        meta = loads_json(info.get("pldmm", "{}"), "pldmm metadata")
+        return isinstance(meta, dict) and meta.get("source") == source
+    except (LakeError, AttributeError):
+        return False
+
+
+def _create(item: ExportItem, data_format: str) -> None:
+    """``create_dataset_from_buffers`` for one item, under the current Minari root."""
     import minari
 
-    check_dataset_id(dataset_id)
+    env = gym.make(item.env_spec)
+    try:
+        dataset = minari.create_dataset_from_buffers(
+            item.dataset_id,
+            episode_buffers(item.cols),
+            env=item.env_spec,
+            eval_env=item.env_spec,
+            observation_space=env.observation_space,
+            action_space=env.action_space,
+            algorithm_name=item.metadata.get("behavior", {}).get("algo"),
+            description=f"pldmm-offline export of {item.metadata.get('family')} task "
+            f"{item.metadata.get('task_id')} ({item.metadata.get('params')})",
+            data_format=data_format,
+        )
+        dataset.storage.update_metadata({"pldmm": json.dumps(item.metadata, sort_keys=True)})
+    finally:
+        env.close()
+
+
+def export_datasets(
+    items: Sequence[ExportItem], root: Path, source: str, data_format: str = "hdf5"
+) -> list[Path]:
+    """Write every item as a Minari dataset under the root ``root``, all or nothing.
+
+    ``source`` names the export (the lake dataset's key): each item's metadata carries it, so
+    a rerun after a kill knows its own datasets. Under an exclusive lock on ``root/.pldmm-
+    export.lock``: a dataset id already there from another source is refused before anything
+    is written; one already there from this source is kept (a killed export's renamed part);
+    the leftover staging folders of this source are removed; every missing dataset is created
+    in one staging root beside the targets, fsynced, and only then renamed into place, one
+    folder rename each. A failure before the renames leaves nothing in place; a kill during
+    them leaves whole datasets only, and the rerun completes the set.
+    """
     if data_format not in ("hdf5", "arrow"):
         raise LakeError(f"unknown Minari data format {data_format!r} (known: hdf5, arrow)")
+    check_count("TASKS_PER_DATASET", len(items), "tasks to export")
+    for item in items:
+        check_dataset_id(item.dataset_id)
+        if item.metadata.get("source") != source:
+            raise LakeError(f"{item.dataset_id}: its metadata does not name the export {source}")
     root = Path(root)
-    target = root / dataset_id
-    if target.exists():
-        raise LakeError(f"a Minari dataset {dataset_id!r} already exists under {root}")
     root.mkdir(parents=True, exist_ok=True)
-    staging = root / f".pldmm-staging-{uuid.uuid4().hex[:8]}"
+    tag = re.sub(r"[^0-9A-Za-z]", "_", source)[:64]
+    with open(root / LOCK, "a") as lock:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
+        todo = []
+        for item in items:
+            target = root / item.dataset_id
+            if target.exists() or target.is_symlink():
+                if target.is_symlink() or not _exported_by(target, source):
+                    raise LakeError(
+                        f"a Minari dataset {item.dataset_id!r} already exists under {root} "
+                        "(not from this export; remove it or export elsewhere)"
+                    )
+                continue
+            todo.append(item)
+        for old in root.glob(f"{STAGING}{tag}-*"):  # a killed run of this export
+            remove_tree(old)
+        staging = root / unique_name(f"{STAGING}{tag}-", "run")
+        try:
+            with _minari_root(staging):
+                for item in todo:
+                    _create(item, data_format)
+            if todo:
+                fsync_tree(staging)
+            for ns_meta in sorted(staging.rglob("namespace_metadata.json")):  # minari's
+                dst = root / ns_meta.relative_to(staging)
+                if not dst.exists():
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(ns_meta, dst)
+            for item in todo:
+                target = root / item.dataset_id
+                target.parent.mkdir(parents=True, exist_ok=True)
+                os.rename(staging / item.dataset_id, target)
+                fsync_path(target.parent)
+        finally:
+            remove_tree(staging)
+    return [root / item.dataset_id for item in items]
+
+
+def checked_steps(dataset_id: str, root: Path) -> int:
+    """Check the Minari dataset ``dataset_id`` under ``root`` before minari opens any of it:
+    plain files and folders only (no symlink, FIFO or device anywhere below ``root``), no HDF5
+    that maps onto other files or loops, and its ``total_steps`` (from ``metadata.json``, 0
+    where it gives none) within ``ROWS_PER_TASK``; returns that count."""
+    check_dataset_id(dataset_id)
+    root = Path(root)
+    path = root / dataset_id
+    data = path / "data"
+    if not (data.is_dir() or data.is_symlink() or path.is_symlink()):
+        raise LakeError(f"no Minari dataset {dataset_id!r} under {root}")
+    where = f"Minari dataset {dataset_id!r}"
     try:
-        with _minari_root(staging):
-            env = gym.make(env_spec)
-            dataset = minari.create_dataset_from_buffers(
-                dataset_id,
-                episode_buffers(cols),
-                env=env_spec,
-                eval_env=env_spec,
-                observation_space=env.observation_space,
-                action_space=env.action_space,
-                algorithm_name=metadata.get("behavior", {}).get("algo"),
-                description=f"pldmm-offline export of {metadata.get('family')} task "
-                f"{metadata.get('task_id')} ({metadata.get('params')})",
-                data_format=data_format,
-            )
-            dataset.storage.update_metadata({"pldmm": json.dumps(metadata, sort_keys=True)})
-            env.close()
-        target.parent.mkdir(parents=True, exist_ok=True)
-        os.rename(staging / dataset_id, target)
-        for ns_meta in staging.rglob("namespace_metadata.json"):  # namespaces minari created
-            dst = root / ns_meta.relative_to(staging)
-            if not dst.exists():
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(ns_meta, dst)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    return target
+        plain(data, root, "dir")
+        for p in sorted(data.rglob("*")):
+            plain(p, root, "dir" if p.is_dir() and not p.is_symlink() else "file")
+    except LakeError as e:
+        raise LakeError(f"{where}: {e}") from None
+    for p in sorted(data.rglob("*")):
+        if p.suffix in (".h5", ".hdf5"):
+            check_hdf5_path(p, where)
+    steps = 0
+    if (data / "metadata.json").is_file():  # the size minari will allocate, before it reads
+        info = read_json(data / "metadata.json", f"{where}: metadata.json")
+        declared = info.get("total_steps") if isinstance(info, dict) else None
+        if isinstance(declared, int) and not isinstance(declared, bool):
+            steps = check_count("ROWS_PER_TASK", declared, f"{where}: total_steps")
+    return steps
 
 
 def read_dataset(dataset_id: str, root: Path) -> tuple[dict[str, np.ndarray], dict, EnvSpec | None]:
     """A Minari dataset under ``root`` -> (checked lake columns, pldmm metadata, env spec)."""
     import minari
 
-    check_dataset_id(dataset_id)
+    checked_steps(dataset_id, root)
     path = Path(root) / dataset_id
-    if not (path / "data").is_dir():
-        raise LakeError(f"no Minari dataset {dataset_id!r} under {root}")
-    for p in sorted((path / "data").rglob("*")):  # before minari opens any of it
-        if p.is_symlink():
-            raise LakeError(f"Minari dataset {dataset_id!r}: {p.name} is a symlink (refused)")
-        if p.suffix in (".h5", ".hdf5"):
-            check_hdf5_path(p, f"Minari dataset {dataset_id!r}")
+    where = f"Minari dataset {dataset_id!r}"
     try:
         dataset = minari.MinariDataset(path / "data")
         episodes = list(dataset.iterate_episodes())
@@ -178,5 +267,5 @@ def read_dataset(dataset_id: str, root: Path) -> tuple[dict[str, np.ndarray], di
         parts["truncated"].append(np.asarray(ep.truncations, bool))
     raw = {k: np.concatenate(v) for k, v in parts.items()}
     cols = check_columns(raw, f"Minari dataset {dataset_id!r}")
-    meta = json.loads(dataset.storage.metadata.get("pldmm", "{}"))
+    meta = loads_object(dataset.storage.metadata.get("pldmm", "{}"), f"{where}: pldmm metadata")
     return cols, meta, dataset.spec.env_spec

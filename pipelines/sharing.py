@@ -24,10 +24,17 @@ import numpy as np
 from lake.durable import TMP, fsync_tree, remove_tree, rename_durably, unique_name
 from lake.errors import LakeError
 from lake.layouts import LAYOUTS, read_corro, read_d4rl, read_rlkit
-from lake.minari_io import check_dataset_id, export_task, read_dataset
-from lake.names import check_task_id
+from lake.limits import check_count, read_json
+from lake.minari_io import (
+    ExportItem,
+    check_dataset_id,
+    checked_steps,
+    export_datasets,
+    read_dataset,
+)
+from lake.names import check_task_id, plain
 from lake.store import SCHEMA_VERSION, Lake
-from lake.transitions import COLUMNS, read_task, write_task
+from lake.transitions import COLUMNS, declared_rows, read_task, write_task
 from pldmm_offline.data import DataError, Transitions
 from pldmm_offline.families import family_of_gym_id, get_family
 from pldmm_offline.families.tasks import TaskSet, TaskSetError, check_task, training_hull
@@ -48,21 +55,42 @@ def minari_id(family: str, quality: str, task_id: str, version: int = 0) -> str:
     return check_dataset_id(f"pldmm/{family}-{quality}-{check_task_id(task_id)}-v{version}")
 
 
+def task_params(family, given: dict, where: str) -> dict[str, float]:
+    """Task parameters from outside (a tasks.json, a Minari env spec's keyword arguments),
+    checked by the family's own rules (:func:`check_task`: names it has, finite numbers, inside
+    what its env accepts); one :class:`PipelineError` line naming ``where``."""
+    if not isinstance(given, dict):
+        raise PipelineError(f"{where}: the task parameters are not a table ({given!r})")
+    try:
+        return check_task(family, given)
+    except TaskSetError as e:
+        raise PipelineError(f"{where}: {e}") from None
+
+
 def export_minari(lake: Lake, key: str, out: Path, data_format: str = "hdf5") -> list[str]:
-    """One Minari dataset per task under the Minari root ``out``; returns the dataset ids."""
+    """One Minari dataset per task under the Minari root ``out``; returns the dataset ids.
+
+    All or nothing for the set (:func:`lake.minari_io.export_datasets`): every task's
+    parameters are checked first, the datasets are staged together and renamed into place
+    once all are whole, and a rerun after a kill completes the set."""
     art, doc = _tasks(lake, key)
     prov = doc["provenance"]
     family = get_family(prov["family"])
     if family.gym_id is None:
         raise PipelineError(f"family {family.name!r} has no gymnasium id; Minari needs an env spec")
-    ids = []
+    items = []
     for t in doc["tasks"]:
-        cols, meta = read_task(art.path, t["task_id"])
-        spec = dataclasses.replace(gym.spec(family.gym_id), kwargs=dict(t["params"]))
+        params = task_params(family, t["params"], f"task {t['task_id']!r}")
         dataset_id = minari_id(family.name, prov.get("quality", "data"), t["task_id"])
-        export_task(cols, {**meta, "split": t["split"]}, dataset_id, spec, out, data_format)
-        ids.append(dataset_id)
-    return ids
+        items.append((t, params, dataset_id))
+    ready = []
+    for t, params, dataset_id in items:
+        cols, meta = read_task(art.path, t["task_id"])
+        spec = dataclasses.replace(gym.spec(family.gym_id), kwargs=params)
+        meta = {**meta, "split": t["split"], "source": art.key}
+        ready.append(ExportItem(cols, meta, dataset_id, spec))
+    export_datasets(ready, Path(out), art.key, data_format)
+    return [item.dataset_id for item in ready]
 
 
 def _export(out: Path, name: str, fill) -> Path:
@@ -105,6 +133,64 @@ def export_artifact(lake: Lake, key: str, out: Path) -> Path:
     return _export(out, f"{art.kind}-{art.key}", lambda staging: shutil.copytree(art.path, staging))
 
 
+ENV_KWARGS = frozenset({"render_mode"})  # gymnasium's own keyword, never a task parameter
+BOX_TOLERANCE = 1e-5
+"""Continuous actions may leave their box by this much times max(1, |bound|) (float rounding
+of a clipped action); beyond it they are refused."""
+
+
+def _spaces(family) -> tuple[gym.Space, gym.Space]:
+    env = family.env(family.nominal)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def check_spaces(spaces: tuple[gym.Space, gym.Space], cols: dict[str, np.ndarray], where: str):
+    """The columns fit the family's spaces: as many state dimensions; discrete actions whole
+    numbers inside ``Discrete(n, start)``; continuous actions of the box's width, inside it
+    (:data:`BOX_TOLERANCE`). One :class:`DataError` line, else None."""
+    obs_space, action_space = spaces
+    obs_dim = int(np.prod(obs_space.shape or ()))
+    if cols["obs"].shape[1] != obs_dim:
+        raise DataError(
+            f"{where}: states have {cols['obs'].shape[1]} dimensions, the family's {obs_dim}"
+        )
+    action = cols["action"]
+    if isinstance(action_space, gym.spaces.Discrete):
+        lo, n = int(action_space.start), int(action_space.n)
+        if action.ndim != 1 or action.dtype.kind not in "iu":
+            raise DataError(
+                f"{where}: the family's actions are discrete (0..{n - 1}); got {action.dtype}"
+                f"{tuple(action.shape)}"
+            )
+        bad = (action < lo) | (action >= lo + n)
+        if bad.any():
+            raise DataError(
+                f"{where}: action {int(action[bad][0])} is outside the family's "
+                f"{n} actions {lo}..{lo + n - 1} ({int(bad.sum())} rows)"
+            )
+    elif isinstance(action_space, gym.spaces.Box):
+        width = int(np.prod(action_space.shape or ()))
+        if action.ndim != 2 or action.shape[1] != width:
+            raise DataError(
+                f"{where}: the family's actions are vectors of {width}; got {action.dtype}"
+                f"{tuple(action.shape)}"
+            )
+        low = np.asarray(action_space.low, np.float64).reshape(-1)
+        high = np.asarray(action_space.high, np.float64).reshape(-1)
+        slack_lo = BOX_TOLERANCE * np.maximum(1.0, np.abs(low))
+        slack_hi = BOX_TOLERANCE * np.maximum(1.0, np.abs(high))
+        bad = (action < low - slack_lo) | (action > high + slack_hi)
+        if bad.any():
+            row, col = np.argwhere(bad)[0]
+            raise DataError(
+                f"{where}: action[{row}][{col}] = {float(action[row, col]):g} is outside the "
+                f"family's box [{low[col]:g}, {high[col]:g}] ({int(bad.any(axis=1).sum())} rows)"
+            )
+
+
 def content_digest(cols: dict[str, np.ndarray]) -> str:
     """sha256 of the transition columns' bytes, in schema order."""
     h = hashlib.sha256()
@@ -119,6 +205,10 @@ def _commit_import(
 ) -> str:
     """Validate and commit ``[(entry, cols)]`` as a datasets artifact keyed by content."""
     family = get_family(family_name)
+    check_count("TASKS_PER_DATASET", len(tasks), "tasks")
+    total = sum(len(cols["obs"]) for _, cols in tasks)
+    check_count("ROWS_PER_DATASET", total, "rows of the dataset in all")
+    spaces = _spaces(family)
     # in range: inside the hull of the dataset's own training tasks (as for a [tasks] table)
     train = [e["params"] for e, _ in tasks if e["split"] == "train"]
     hull = TaskSet((), (), training_hull(family.params, train)) if train else None
@@ -126,10 +216,12 @@ def _commit_import(
     for entry, _ in tasks:
         check_task_id(entry["task_id"])
     for entry, cols in tasks:
+        where = f"task {entry.get('source_name', entry['task_id'])!r}"
+        check_spaces(spaces, cols, where)
         try:
             Transitions(**cols).validate()
         except DataError as e:
-            raise DataError(f"task {entry['task_id']!r}: {e}") from None
+            raise DataError(f"{where}: {e}") from None
         entries.append(
             {
                 **entry,
@@ -175,14 +267,19 @@ def import_minari(lake: Lake, root: Path, train: Sequence[str], test: Sequence[s
     envs imports as well as one we exported.
     """
     tasks, families = [], set()
+    check_count("TASKS_PER_DATASET", len(train) + len(test), "tasks")
+    total = 0
+    for dataset_id in [*train, *test]:  # every dataset checked, and rows counted, before any read
+        total += checked_steps(dataset_id, root)
+        check_count("ROWS_PER_DATASET", total, "rows of the dataset in all")
     for split, ids in (("train", train), ("test", test)):
         for i, dataset_id in enumerate(ids):
-            check_dataset_id(dataset_id)
             cols, meta, env_spec = read_dataset(dataset_id, root)
             if env_spec is None:
                 raise LakeError(f"Minari dataset {dataset_id!r} has no env spec to name its family")
             family = family_of_gym_id(env_spec.id)
-            params = {p: float(env_spec.kwargs.get(p, family.nominal[p])) for p in family.params}
+            kwargs = {k: v for k, v in dict(env_spec.kwargs).items() if k not in ENV_KWARGS}
+            params = task_params(family, kwargs, f"Minari dataset {dataset_id!r}")
             families.add(family.name)
             tasks.append(({"task_id": f"{split}-{i:02d}", "split": split, "params": params}, cols))
     if len(families) != 1:
@@ -195,18 +292,29 @@ def import_minari(lake: Lake, root: Path, train: Sequence[str], test: Sequence[s
 def import_parquet(lake: Lake, folder: Path) -> str:
     """A folder in the lake's dataset layout (tasks.json + transitions/task=*/) -> its key."""
     folder = Path(folder)
+    sidecar = folder / "tasks.json"
+    if sidecar.exists() or sidecar.is_symlink():
+        plain(sidecar, folder)
+    doc = read_json(sidecar, f"{folder.name}/tasks.json")
     try:
-        doc = json.loads((folder / "tasks.json").read_text())
-        family = doc["provenance"]["family"]
-        entries = [{k: t[k] for k in ("task_id", "split", "params")} for t in doc["tasks"]]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        family_name = doc["provenance"]["family"]
+        listed = doc["tasks"]
+        check_count("TASKS_PER_DATASET", len(listed), "tasks")
+        entries = [{k: t[k] for k in ("task_id", "split", "params")} for t in listed]
+    except (KeyError, TypeError) as e:
         raise LakeError(f"{folder} is not an exported pldmm dataset (tasks.json: {e})") from None
+    family = get_family(family_name)
     for t in entries:  # names are data: checked before any path is built from them
         check_task_id(t["task_id"])
         if t["split"] not in ("train", "test"):
             raise LakeError(f"task {t['task_id']!r}: split {t['split']!r} is not train or test")
+        t["params"] = task_params(family, t["params"], f"task {t['task_id']!r}")
+    total = 0
+    for t in entries:  # rows from each file's metadata, before any column is read
+        total += declared_rows(folder, t["task_id"])
+        check_count("ROWS_PER_DATASET", total, "rows of the dataset in all")
     tasks = [(e, read_task(folder, e["task_id"])[0]) for e in entries]
-    return _commit_import(lake, family, tasks, {"parquet": folder.name})
+    return _commit_import(lake, family_name, tasks, {"parquet": folder.name})
 
 
 def parse_task_spec(text: str) -> tuple[str, dict[str, float] | None]:
@@ -244,11 +352,10 @@ def import_layout(
     if layout not in LAYOUTS:
         raise PipelineError(f"unknown layout {layout!r} (known: {', '.join(LAYOUTS)})")
     family = get_family(family_name)
-    env = family.env(family.nominal)
-    obs_dim = int(np.prod(env.observation_space.shape or ()))
-    discrete = isinstance(env.action_space, gym.spaces.Discrete)
-    action_dim = 1 if discrete else int(np.prod(env.action_space.shape or ()))
-    env.close()
+    obs_space, action_space = _spaces(family)
+    obs_dim = int(np.prod(obs_space.shape or ()))
+    discrete = isinstance(action_space, gym.spaces.Discrete)
+    action_dim = 1 if discrete else int(np.prod(action_space.shape or ()))
     specs = [
         (split, *parse_task_spec(t)) for split, ts in (("train", train), ("test", test)) for t in ts
     ]
@@ -269,15 +376,7 @@ def import_layout(
                 f"task {name!r}: the {layout} layout does not store its parameters; name them: "
                 f"{name}:{example}"
             )
-        try:
-            params = check_task(family, params)
-        except TaskSetError as e:
-            raise PipelineError(f"task {name!r}: {e}") from None
-        if cols["obs"].shape[1] != obs_dim:
-            raise DataError(
-                f"task {name!r}: states have {cols['obs'].shape[1]} dimensions, "
-                f"{family_name} has {obs_dim}"
-            )
+        params = task_params(family, params, f"task {name!r}")
         task_id = f"{split}-{counters[split]:02d}"
         counters[split] += 1
         entry = {"task_id": task_id, "split": split, "params": params, "source_name": name}

@@ -78,14 +78,7 @@ def definition_problems(f: TaskFamily) -> list[str]:
     rng = f.train_range if isinstance(f.train_range, Mapping) else {}
     if set(rng) != want:
         out.append(f"train_range must give every parameter {sorted(want)}, got {sorted(rng)}")
-    for p, bounds in rng.items():
-        try:
-            lo, hi = (float(b) for b in bounds)
-        except (TypeError, ValueError):
-            out.append(f"train_range[{p!r}] must be (low, high), got {bounds!r}")
-            continue
-        if not lo <= hi:
-            out.append(f"train_range[{p!r}] has low {lo} above high {hi}")
+    out += _bounds_problems("train_range", rng)
     for name in ("make_env", "termination_fn"):
         if not callable(getattr(f, name)):
             out.append(f"{name} must be callable")
@@ -100,10 +93,29 @@ def definition_problems(f: TaskFamily) -> list[str]:
             )
     else:
         out.append(f'varies must be "transition" or "reward", got {f.varies!r}')
+    if f.domain is not None:
+        if not isinstance(f.domain, Mapping) or not set(f.domain) <= want:
+            out.append(f"domain must map parameters {sorted(want)} to (low, high)")
+        else:
+            out += _bounds_problems("domain", f.domain)
     if isinstance(f.max_episode_steps, bool) or not isinstance(f.max_episode_steps, int):
         out.append(f"max_episode_steps must be an integer, got {f.max_episode_steps!r}")
     elif f.max_episode_steps < 1:
         out.append(f"max_episode_steps must be >= 1, got {f.max_episode_steps}")
+    return out
+
+
+def _bounds_problems(name: str, bounds_of: Mapping[str, object]) -> list[str]:
+    """What is wrong with a mapping of parameter -> ``(low, high)`` called ``name``."""
+    out = []
+    for p, bounds in bounds_of.items():
+        try:
+            lo, hi = (float(b) for b in bounds)  # type: ignore[attr-defined]
+        except (TypeError, ValueError):
+            out.append(f"{name}[{p!r}] must be (low, high), got {bounds!r}")
+            continue
+        if not lo <= hi:
+            out.append(f"{name}[{p!r}] has low {lo} above high {hi}")
     return out
 
 
@@ -149,6 +161,11 @@ class TaskFamily:
         planning_bonus: optional, a score that MPC adds to each candidate's predicted return
             to guide its search (MountainCar: the highest position reached, PerSim's shaping);
             *planning only*, never part of a reported return.
+        domain: optional, inclusive ``(low, high)`` per parameter: the values the family's env
+            accepts. Every task that enters from outside (a ``[tasks]`` table, an imported
+            dataset, ``--task``) is checked against it; where it is None (or leaves a
+            parameter out) the rule of :func:`pldmm_offline.families.tasks.param_domain`
+            applies.
     """
 
     name: str
@@ -171,6 +188,7 @@ class TaskFamily:
     version: str | None = None
     true_step: TrueStepFn | None = None
     planning_bonus: PlanningBonusFn | None = None
+    domain: Mapping[str, tuple[float, float]] | None = None
 
     def __post_init__(self) -> None:
         """Check the definition at once, so a bad family fails where it is written, with one

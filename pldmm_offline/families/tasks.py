@@ -60,11 +60,44 @@ def training_hull(params: Sequence[str], train: Sequence[Params]) -> dict[str, t
     return {p: (min(float(t[p]) for t in train), max(float(t[p]) for t in train)) for p in params}
 
 
+DOMAIN_SPAN = 1000.0
+"""How far beyond its declared tasks a family without a ``domain`` accepts a parameter."""
+
+
+def param_domain(family: TaskFamily) -> dict[str, tuple[float, float]]:
+    """The inclusive ``(low, high)`` that :func:`check_task` accepts per parameter.
+
+    The family's own :attr:`TaskFamily.domain` where it gives one. Otherwise a rule from what
+    the family declares (its nominal task, training range, train and test tasks): a parameter
+    whose declared values are all positive (a mass, a force, a length, a scale factor) must
+    stay positive, within ``DOMAIN_SPAN`` times below the smallest and above the largest of
+    them; any other parameter within ``DOMAIN_SPAN`` times the largest magnitude, either sign.
+    So ``force = -1e30`` for CartPole (declared 3 to 18) is refused: its env would accept it
+    and produce nothing but diverging states.
+    """
+    own = dict(family.domain or {})
+    out = {}
+    for p in family.params:
+        if p in own:
+            lo, hi = own[p]
+            out[p] = (float(lo), float(hi))
+            continue
+        values = [float(family.nominal[p]), *(float(b) for b in family.train_range[p])]
+        values += [float(t[p]) for t in (*family.train_tasks, *family.test_tasks) if p in t]
+        if min(values) > 0:
+            out[p] = (min(values) / DOMAIN_SPAN, max(values) * DOMAIN_SPAN)
+        else:
+            big = max(abs(v) for v in values) or 1.0
+            out[p] = (-big * DOMAIN_SPAN, big * DOMAIN_SPAN)
+    return out
+
+
 def check_task(family: TaskFamily, task: Mapping[str, object]) -> dict[str, float]:
     """``task`` with every parameter of ``family`` (missing ones at ``nominal``), as floats.
 
     Raises :class:`TaskSetError` for an unknown parameter name, a value that is not a finite
-    number, or a value the family refuses (its ``make_env`` raises).
+    number, or a value the family refuses (its ``make_env`` raises, or the value lies outside
+    :func:`param_domain`).
     """
     unknown = sorted(set(task) - set(family.params))
     if unknown:
@@ -75,17 +108,25 @@ def check_task(family: TaskFamily, task: Mapping[str, object]) -> dict[str, floa
     out = {}
     for p in family.params:
         value = task.get(p, family.nominal[p])
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, int | float)
-            or not math.isfinite(value)
-        ):
-            raise TaskSetError(f"family {family.name!r}: {p} = {value!r} is not a finite number")
-        out[p] = float(value)
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        try:
+            finite = number and math.isfinite(value)  # type: ignore[arg-type]
+        except OverflowError:  # an int too large for a float
+            finite = False
+        if not finite:
+            shown = repr(value) if len(repr(value)) <= 40 else repr(value)[:37] + "..."
+            raise TaskSetError(f"family {family.name!r}: {p} = {shown} is not a finite number")
+        out[p] = float(value)  # type: ignore[arg-type]
     try:
         family.env(out).close()
     except Exception as e:  # the family's own check, whatever it raises
         raise TaskSetError(f"family {family.name!r} refuses the task {out}: {e}") from None
+    for p, (lo, hi) in param_domain(family).items():
+        if not lo <= out[p] <= hi:
+            raise TaskSetError(
+                f"family {family.name!r} refuses the task {out}: {p} = {out[p]:g} is outside "
+                f"[{lo:g}, {hi:g}], the values it accepts"
+            )
     return out
 
 
