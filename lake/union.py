@@ -50,7 +50,7 @@ class LakeSet:
         return out
 
     def find(self, key_prefix: str, check: bool = True) -> Artifact:
-        hits = {}
+        hits: dict[tuple[str, str], Artifact] = {}
         for lake in self.lakes:
             try:
                 a = lake.find(key_prefix, check=False)

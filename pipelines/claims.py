@@ -31,6 +31,7 @@ import statistics
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 from scipy import stats
 
@@ -208,7 +209,15 @@ class _Decider:
             out.append(Comparison(label, "log10 error ratio", seeds, effects, 0.0, True, extra))
         return out
 
-    def ret(self, a, b, effect, threshold: float, statistic: str, groups=tuple(GROUPS)) -> list:
+    def ret(
+        self,
+        a: tuple[str, str],
+        b: tuple[str, str],
+        effect: Callable[[float, float], float | None],
+        threshold: float,
+        statistic: str,
+        groups=tuple(GROUPS),
+    ) -> list:
         """``a``'s return above ``b``'s (``effect`` of the two), per group."""
         if not (self.has(*a, "return") and self.has(*b, "return")):
             return []
@@ -219,6 +228,10 @@ class _Decider:
                 label = f"{_name(*a)} vs {_name(*b)} (return), {g}"
                 out.append(Comparison(label, statistic, seeds, effects, threshold, False))
         return out
+
+
+def _positive(x: object) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
 
 
 def _relative(a: float, b: float) -> float:
@@ -284,8 +297,8 @@ def _latent_effects(found: Sequence[rp.Run]) -> dict[tuple, tuple[Comparison, ..
             for r in rows:
                 un = r.get("unrefined") or {}
                 own, other = un.get("one_step_error"), un.get("best_other_error")
-                if rp._finite(own) and rp._finite(other) and own > 0 and other > 0:
-                    ratios.append(math.log10(other / own))
+                if _positive(own) and _positive(other):
+                    ratios.append(math.log10(cast(float, other) / cast(float, own)))
             if ratios and len(ratios) == len(rows):
                 c8[where][group].setdefault(run.seed, statistics.fmean(ratios))
     out: dict[tuple, tuple[Comparison, ...]] = defaultdict(tuple)

@@ -19,18 +19,19 @@ import numpy as np
 
 from lake.errors import LakeError
 from lake.store import Artifact, Lake
+from lake.union import LakeSet
 from pldmm_offline import paper
 from pldmm_offline.metrics import READINGS
 
 from .errors import PipelineError
 
 
-def _upstream(lake: Lake, art: Artifact, stage: str, kind: str) -> Artifact:
+def _upstream(lake: Lake | LakeSet, art: Artifact, stage: str, kind: str) -> Artifact:
     key = art.manifest["inputs"]["upstream"][stage]
     return lake.get(kind, key)
 
 
-def setting_of(lake: Lake, art: Artifact) -> tuple[str, str | None]:
+def setting_of(lake: Lake | LakeSet, art: Artifact) -> tuple[str, str | None]:
     """(family, data quality) of an evaluate artifact, from its inputs and its dataset."""
     family = art.manifest["inputs"]["config"]["family"]
     try:

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from lake.errors import LakeError, MissingArtifactError
 from lake.store import Artifact, Lake
 from lake.tensors import load_pt
+from lake.union import LakeSet
 from pldmm_offline import paper
 from pldmm_offline.inference import PLDMM, get_method
 from pldmm_offline.metrics import DEFAULT_READING
@@ -73,7 +74,7 @@ TABLE3_ENVS = {  # Table 3's environments, read as the first setting of each
 }
 
 
-def _get(lake: Lake, kind: str, key: str | None) -> Artifact | None:
+def _get(lake: Lake | LakeSet, kind: str, key: str | None) -> Artifact | None:
     if key is None:
         return None
     try:
@@ -116,7 +117,7 @@ def _variant(length: int | None, beta: float | None) -> str:
     return ",".join(parts)
 
 
-def runs(lake: Lake, keys: set[str] | None = None) -> list[Run]:
+def runs(lake: Lake | LakeSet, keys: set[str] | None = None) -> list[Run]:
     """The evaluate artifacts of ``lake`` (only those in ``keys`` if given), with their inputs."""
     policies: dict[tuple[str, str], Artifact] = {}
     for art in lake.list("policies"):
@@ -188,7 +189,7 @@ def _paper_readings(run: Run) -> dict[str, dict[str, dict]]:
     return out
 
 
-def gather(lake: Lake, keys: set[str] | None = None) -> list[dict]:
+def gather(lake: Lake | LakeSet, keys: set[str] | None = None) -> list[dict]:
     """Every number of every run in long form (:data:`COLUMNS`)."""
     rows: list[dict] = []
     for run in runs(lake, keys):
@@ -464,7 +465,7 @@ def _table4(agg: dict[tuple, Value], in_range: dict[tuple, bool]) -> PaperTable:
                       cols, tuple(rows))  # fmt: skip
 
 
-def _table6(lake: Lake, datasets: set[str] | None) -> PaperTable:
+def _table6(lake: Lake | LakeSet, datasets: set[str] | None) -> PaperTable:
     """Table 6: the behavior data's return per training task and trajectory length."""
     ours: dict[tuple[str, str], list[Value | None]] = {}
     for art in lake.list("datasets"):
@@ -493,7 +494,7 @@ def _table6(lake: Lake, datasets: set[str] | None) -> PaperTable:
 
 
 def paper_tables(
-    lake: Lake, rows: list[dict], datasets: set[str] | None = None
+    lake: Lake | LakeSet, rows: list[dict], datasets: set[str] | None = None
 ) -> list[PaperTable]:
     agg = aggregate(rows)
     in_range = {(r["setting"], r["dynamic_index"] if r["dynamic_index"] is not None
@@ -568,7 +569,7 @@ class LatentSet:
         return float((labels[nearest] == labels).mean())
 
 
-def latent_sets(lake: Lake | None, found: list[Run]) -> list[LatentSet]:
+def latent_sets(lake: Lake | LakeSet | None, found: list[Run]) -> list[LatentSet]:
     """The latents each run's adapt artifact fixed (methods with a latent per member only)."""
     import torch
 

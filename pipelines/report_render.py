@@ -330,7 +330,7 @@ def _claims_markdown(claims: list[cl.ClaimResult], level: int) -> list[str]:
         "|---|---|---|---|---|",
     ]
     for c in claims:
-        counts = defaultdict(int)
+        counts: dict[str, int] = defaultdict(int)
         for x in c.comparisons:
             counts[x.verdict] += 1
         tally = ", ".join(f"{n} {v}" for v, n in sorted(counts.items()))
