@@ -94,8 +94,7 @@ class ExportItem:
     env_spec: EnvSpec
 
 
-STAGING = ".pldmm-staging-"
-LOCK = ".pldmm-export.lock"  # hidden names: minari's listings skip them
+STAGING = ".pldmm-staging-"  # a hidden name: minari's listings skip it
 
 
 def _exported_by(target: Path, source: str) -> bool:
@@ -137,13 +136,14 @@ def export_datasets(
     """Write every item as a Minari dataset under the root ``root``, all or nothing.
 
     ``source`` names the export (the lake dataset's key): each item's metadata carries it, so
-    a rerun after a kill knows its own datasets. Under an exclusive lock on ``root/.pldmm-
-    export.lock``: a dataset id already there from another source is refused before anything
-    is written; one already there from this source is kept (a killed export's renamed part);
-    the leftover staging folders of this source are removed; every missing dataset is created
-    in one staging root beside the targets, fsynced, and only then renamed into place, one
-    folder rename each. A failure before the renames leaves nothing in place; a kill during
-    them leaves whole datasets only, and the rerun completes the set.
+    a rerun after a kill knows its own datasets. Under an exclusive ``flock`` on the root
+    folder (one export into a root at a time): a dataset id already there from another source
+    is refused before anything is written; one already there from this source is kept (a
+    killed export's renamed part); the leftover staging folders of this source are removed;
+    every missing dataset is created in one staging root beside the targets, fsynced, and only
+    then renamed into place, one folder rename each. A failure before the renames leaves
+    nothing in place; a kill during them leaves whole datasets only, and the rerun completes
+    the set.
     """
     if data_format not in ("hdf5", "arrow"):
         raise LakeError(f"unknown Minari data format {data_format!r} (known: hdf5, arrow)")
@@ -155,8 +155,9 @@ def export_datasets(
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     tag = re.sub(r"[^0-9A-Za-z]", "_", source)[:64]
-    with open(root / LOCK, "a") as lock:
-        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
+    lock = os.open(root, os.O_RDONLY | os.O_DIRECTORY)  # an flock on the root folder itself
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX)
         todo = []
         for item in items:
             target = root / item.dataset_id
@@ -189,6 +190,8 @@ def export_datasets(
                 fsync_path(target.parent)
         finally:
             remove_tree(staging)
+    finally:
+        os.close(lock)  # and with it the lock
     return [root / item.dataset_id for item in items]
 
 

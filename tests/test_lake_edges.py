@@ -406,7 +406,7 @@ def test_deep_toml_and_long_numbers_in_a_pipeline_are_refused(tmp_path, lake, ti
     refused(["run", str(huge)], lake, "malformed pipeline file")
 
 
-def test_a_sweep_over_the_cell_cap_is_refused_before_any_cell_is_built(tmp_path, monkeypatch):
+def test_a_sweep_of_a_million_cells_is_refused_before_any_cell_is_built(tmp_path):
     sweep = tmp_path / "big.toml"
     axes = "\n".join(f"'{k}' = {list(range(1, 11))}" for k in
                      ("train.steps", "train.batch_size", "model.latent_dim", "evaluate.horizon",
@@ -414,6 +414,9 @@ def test_a_sweep_over_the_cell_cap_is_refused_before_any_cell_is_built(tmp_path,
     sweep.write_text(f'[base.pipeline]\nfamily = "cartpole_force"\n\n[axes]\n{axes}\n')
     r = runner.invoke(app, ["sweep", "plan", str(sweep)])  # a million cells
     assert r.exit_code == 2 and "1,000,000 cells or more, over the cap" in r.stderr, r.output
+
+
+def test_the_sweep_cell_cap_can_be_lowered(tmp_path, monkeypatch):
     small = tmp_path / "small.toml"
     small.write_text('[base.pipeline]\nfamily = "cartpole_force"\n\n[axes]\nseed = [0, 1, 2]\n')
     monkeypatch.setenv("PLDMM_LIMIT_SWEEP_CELLS", "2")
