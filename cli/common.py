@@ -57,9 +57,17 @@ PipelineArg = Annotated[
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output on stderr.")]
 
 
+def os_error_line(e: OSError) -> str:
+    """One line for an error of the machine: what failed (``strerror``) and on which path."""
+    what = e.strerror or str(e) or type(e).__name__
+    paths = [str(p) for p in (e.filename, e.filename2) if p is not None]
+    return f"{what}: {' -> '.join(paths)}" if paths else what
+
+
 def guarded(fn):
-    """Turn bad-input errors into one line on stderr and exit code 2, and a diverged run
-    (:class:`NonFiniteError`) into one line and exit code 1."""
+    """Turn bad-input errors into one line on stderr and exit code 2; a diverged run
+    (:class:`NonFiniteError`) and an error of the machine (a full disk, a refused permission,
+    any other :class:`OSError`, memory exhausted) into one line and exit code 1."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -70,6 +78,12 @@ def guarded(fn):
             raise typer.Exit(2) from None
         except WORK_FAILED as e:
             typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(1) from None
+        except OSError as e:
+            typer.echo(f"error: {os_error_line(e)}", err=True)
+            raise typer.Exit(1) from None
+        except MemoryError:
+            typer.echo("error: out of memory", err=True)
             raise typer.Exit(1) from None
 
     return wrapper

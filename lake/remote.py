@@ -29,6 +29,7 @@ import builtins
 import hashlib
 import json
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -52,6 +53,7 @@ from .store import (
 
 CHUNK = 1 << 20
 VERSION_PREFIX = "v-"
+VERSION = re.compile(r"v-[0-9]{1,20}-[0-9a-f]{12}")  # exactly what _new_version writes
 
 
 def default_cache(uri: str) -> Path:
@@ -144,8 +146,11 @@ class RemoteLake(Lake):
         version = manifest.get("version")
         if version is None:  # a lake written before versions
             return self._r(kind, key)
-        if not isinstance(version, str) or not version.startswith(VERSION_PREFIX):
-            raise LakeError(f"manifest of {kind}/{key} names a bad version {version!r}")
+        if not isinstance(version, str) or not VERSION.fullmatch(version):
+            raise LakeError(
+                f"manifest of {kind}/{key} names a bad version {version!r} (expected "
+                "v-<seconds>-<12 hex digits>, as a commit writes it)"
+            )
         return self._r(kind, key, version)
 
     def _new_version(self) -> str:
@@ -291,7 +296,11 @@ class RemoteLake(Lake):
             if bad:
                 problems += bad
                 continue
-            prefix = self._files_prefix(a.kind, a.key, a.manifest)
+            try:
+                prefix = self._files_prefix(a.kind, a.key, a.manifest)
+            except LakeError as e:  # a version that is not one: reported, never followed
+                problems.append(f"{a.kind}/{a.key}: {e}")
+                continue
             listed = a.manifest["files"]
             remote = {
                 i.path[len(prefix) + 1 :]: i

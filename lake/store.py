@@ -489,8 +489,18 @@ class Lake:
         return self.verify_local(self.list() if artifacts is None else artifacts)
 
     def verify_local(self, artifacts: builtins.list[Artifact]) -> builtins.list[str]:
-        """:meth:`verify` on the local copies of ``artifacts`` (for a remote lake: its mirror)."""
-        problems = [line for a in artifacts for line in self._problems(a, rehash=True)]
+        """:meth:`verify` on the local copies of ``artifacts`` (for a remote lake: its mirror).
+        An artifact folder that is a symlink, or resolves outside ``<root>/<kind>/``, is
+        refused as such (its files are not read: they are not the lake's)."""
+        problems, base = [], self.root.resolve()
+        for a in artifacts:
+            where = f"{a.kind}/{a.key}"
+            if a.path.is_symlink():
+                problems.append(f"{where}: the artifact folder is a symlink (refused)")
+            elif not a.path.resolve().is_relative_to(base / a.kind):
+                problems.append(f"{where}: the artifact folder resolves outside the lake (refused)")
+            else:
+                problems += self._problems(a, rehash=True)
         return problems + self._lineage_problems(artifacts)
 
     def manifest_digest_of(self, kind: str, key: str) -> str | None:
@@ -521,13 +531,22 @@ class Lake:
         rest = name.removeprefix(TMP).removeprefix(TRASH)
         return rest.split("-", 1)[0]
 
-    def garbage(self, grace: float = GRACE_S, units: bool = False) -> builtins.list[Path]:
+    def garbage(
+        self, grace: float = GRACE_S, units: bool = False, on_skip=None
+    ) -> builtins.list[Path]:
         """What killed runs left behind and no writer uses: temporary and trash folders older
         than ``grace`` seconds whose key no live lease holds, and the scratch state under
         ``_work/`` of keys that are committed (and not being redone). Scratch state of an
         unfinished stage (a checkpoint to resume from) is kept. With ``units``, also every
         folder of reusable units (``_units/``) that no writer holds: nothing is lost but time,
-        as each unit is redone when a stage needs it again."""
+        as each unit is redone when a stage needs it again. An entry under ``_work/<kind>/``
+        that is not a key's folder (a stray file, a symlink, another name) is left alone and
+        named in one line to ``on_skip`` (default: stderr)."""
+        import sys
+
+        def _stderr_line(line: str) -> None:
+            print(line, file=sys.stderr)
+
         out = []
         for kind in KINDS:
             if units and (shelf := self.root / "_units" / kind).is_dir():
@@ -551,11 +570,13 @@ class Lake:
                             continue
                     out.append(p)
             work = self.root / "_work" / kind
-            if work.is_dir():
+            if work.is_dir() and not work.is_symlink():
                 for p in sorted(work.iterdir()):
-                    if not _KEY.fullmatch(p.name):
-                        if age_of(p.name, p) >= grace:
-                            out.append(p)
+                    if not _KEY.fullmatch(p.name) or p.is_symlink() or not p.is_dir():
+                        # not a key's scratch folder: nothing a stage writes, so not ours to
+                        # remove (nor to descend into)
+                        line = f"gc: left {p.relative_to(self.root)} alone (not a key's folder)"
+                        (on_skip or _stderr_line)(line)
                         continue
                     if self.leases.is_held(kind, p.name):
                         continue

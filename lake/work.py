@@ -161,8 +161,14 @@ class WorkArea:
         pointer = self._pointer(name)
         file = f"{name}.{uuid.uuid4().hex[:12]}.pt"
         path = self.path / file
-        save_pt(state, path)
-        write_bytes(pointer, json.dumps({"file": file, **file_entry(path)}).encode())
+        try:  # a full disk mid-save leaves no partial checkpoint file behind
+            save_pt(state, path)
+            write_bytes(pointer, json.dumps({"file": file, **file_entry(path)}).encode())
+        except BaseException as e:
+            path.unlink(missing_ok=True)
+            if isinstance(e, RuntimeError) and isinstance(e.__context__, OSError):
+                raise e.__context__ from None  # torch's writer hides the full disk behind it
+            raise
         for stale in self.path.glob(f"{name}.*.pt"):  # the previous checkpoint, and leftovers
             if stale.name != file:
                 stale.unlink(missing_ok=True)
