@@ -301,6 +301,8 @@ def import_parquet(lake: Lake, folder: Path) -> str:
         listed = doc["tasks"]
         check_count("TASKS_PER_DATASET", len(listed), "tasks")
         entries = [{k: t[k] for k in ("task_id", "split", "params")} for t in listed]
+        if not isinstance(family_name, str):
+            raise TypeError(f"family {family_name!r} is not a name")
     except (KeyError, TypeError) as e:
         raise LakeError(f"{folder} is not an exported pldmm dataset (tasks.json: {e})") from None
     family = get_family(family_name)

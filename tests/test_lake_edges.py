@@ -233,6 +233,20 @@ def test_bad_task_parameters_in_tasks_json_are_refused(tmp_path, lake, episodes,
     refused(["lake", "import", "--parquet", str(folder)], lake, message)
 
 
+@pytest.mark.parametrize(
+    "doc, message",
+    [
+        ({"provenance": {"family": ["cartpole_force"]}, "tasks": []}, "is not a name"),
+        ({"provenance": {"family": "cartpole_force"}, "tasks": 3}, "not an exported"),
+        ({"provenance": {"family": "cartpole_force"}, "tasks": ["train-00"]}, "not an exported"),
+    ],
+)
+def test_a_malformed_tasks_json_is_one_line(tmp_path, lake, episodes, doc, message):
+    folder = write_exported(tmp_path / "shared", episodes)
+    (folder / "tasks.json").write_text(json.dumps(doc))
+    refused(["lake", "import", "--parquet", str(folder)], lake, message)
+
+
 def _set_env_kwargs(root: Path, dataset_id: str, kwargs: dict) -> None:
     """Rewrite a Minari dataset's env spec, as a colleague's recording might carry it."""
     path = root / dataset_id / "data" / "metadata.json"
