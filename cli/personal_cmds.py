@@ -10,7 +10,14 @@ from typing import Annotated
 import typer
 
 from lake.remote import open_lake
-from pipelines.personalize import load_personalized_artifact, load_reward, personalize, plan, ppo_on
+from pipelines.personalize import (
+    load_personalized_artifact,
+    load_reward,
+    online_source,
+    personalize,
+    plan,
+    ppo_on,
+)
 from pipelines.spec import section_config
 from pldmm_offline.families.tasks import TaskSetError, check_task
 
@@ -80,11 +87,34 @@ def plan_cmd(
     ] = None,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     set_: SetOpt = None,
+    online: Annotated[
+        bool,
+        typer.Option(
+            "--online",
+            help="In the --task simulator, re-infer the latents from the episodes' own recent "
+            "transitions (online task inference).",
+        ),
+    ] = False,
+    window: Annotated[
+        int, typer.Option("--window", help="Online: transitions kept (default: the encoder's L).")
+    ] = 0,
+    every: Annotated[int, typer.Option("--every", help="Online: re-infer every n steps.")] = 1,
+    prior: Annotated[
+        float, typer.Option("--prior", help="Online: weight of the fixed latents, 0..1.")
+    ] = 0.0,
 ) -> None:
     """MPC (random shooting or CEM, §4.3) inside a personalized model; --set evaluate.k=v."""
     p = load_personalized_artifact(open_lake(lake), key)
     cfg = section_config("evaluate", set_ or [], seed)
-    print_json(plan(p, cfg, load_reward(reward) if reward else None, _task(p.family, task), seed))
+    if online and task is None:
+        raise PipelineError(
+            "--online needs --task: the latents follow a real episode's transitions"
+        )
+    source = (
+        online_source(p, {"window": window, "every": every, "prior": prior}) if online else None
+    )
+    fn = load_reward(reward) if reward else None
+    print_json(plan(p, cfg, fn, _task(p.family, task), seed, source))
 
 
 def ppo_personalized(key: str, lake: str, reward: str | None, overrides: list[str]) -> None:

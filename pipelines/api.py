@@ -251,13 +251,24 @@ def personalized_env(
 
 
 def mpc_policy(
-    lake: LakeLike, key: str, *, reward_fn=None, overrides: Sequence[str] = (), seed: int = 0
+    lake: LakeLike,
+    key: str,
+    *,
+    reward_fn=None,
+    overrides: Sequence[str] = (),
+    seed: int = 0,
+    online: dict | None = None,
 ):
     """The MPC (random shooting or CEM, §4.3) on a ``pldmm personalize`` model: a batched
-    ``act(obs (E, S) tensor) -> actions``; ``overrides`` set ``[evaluate]`` fields."""
+    ``act(obs (E, S) tensor) -> actions``; ``overrides`` set ``[evaluate]`` fields.
+
+    ``online = {"window": W, "every": n, "prior": w}`` (each optional; the window defaults to
+    the encoder's context length L) returns a controller that re-infers the latents from the
+    transitions its consecutive calls reveal (:class:`pldmm_offline.drift.OnlineController`:
+    call it with each new observation, ``reset()`` after an env reset)."""
     p = _personal.load_personalized_artifact(_lake(lake), key)
     cfg: EvaluateConfig = section_config("evaluate", overrides, seed)
-    return _personal.mpc_policy(p, cfg, reward_fn, seed)
+    return _personal.mpc_policy(p, cfg, reward_fn, seed, _personal.online_source(p, online))
 
 
 def _make_env(lake=None, artifact=None, task=None, **kwargs) -> gym.Env:

@@ -55,6 +55,7 @@ STAGE_VERSIONS = {
     # 5: as evaluate 5; 6: the test tasks' runs in lockstep, each curve point and the final
     # evaluation one batch over the tasks (stacked actors: as ppo 6)
     "combo": 6,
+    "drift": 1,  # MPC episodes whose true task changes mid-episode (pldmm_offline.drift)
     # the offline meta-RL baselines (pldmm_offline/omrl)
     "focal": 2,  # FOCAL (Li et al., 2020); 2: the KL's gradient reaches log pi_b(a_pi)
     "macaw": 1,  # MACAW (Mitchell et al., 2021)
@@ -74,6 +75,7 @@ KINDS = {
     "evaluate": "evals",
     "ppo": "policies",
     "combo": "policies",
+    "drift": "evals",
     "focal": "policies",
     "macaw": "policies",
     "merpo": "policies",
@@ -89,6 +91,7 @@ _LIBS = {
     "evaluate": ("torch", "gymnasium", "numpy"),
     "ppo": ("torch", "stable-baselines3", "gymnasium", "numpy"),
     "combo": ("torch", "gymnasium", "numpy"),
+    "drift": ("torch", "gymnasium", "numpy"),
     "focal": ("torch", "gymnasium", "numpy"),
     "macaw": ("torch", "gymnasium", "numpy"),
     "merpo": ("torch", "gymnasium", "numpy"),
@@ -212,6 +215,15 @@ def plan(spec: PipelineSpec) -> dict[str, StageKey]:
     if spec.combo is not None:
         config = {**fam, **spec.combo.to_dict(), "evaluate": spec.evaluate.to_dict(), **placed}
         keys["combo"] = key("combo", config, {"adapt": keys["adapt"].key})
+    if spec.drift is not None:  # episodes that drift: PLDMM fixed and online, the oracle, CaDM
+        config = {**fam, **spec.drift.to_dict(), "evaluate": spec.evaluate.to_dict(), **placed}
+        upstream = {"adapt": keys["adapt"].key}
+        if spec.oracle is not None:
+            config["oracle"] = spec.oracle.to_dict()
+            upstream |= {"oracle": keys["oracle"].key, "collect": keys["collect"].key}
+        if spec.baselines is not None:
+            upstream |= {f"adapt:{c}": keys[f"adapt:{c}"].key for c in codes}
+        keys["drift"] = key("drift", config, upstream)
     for code in OMRL_CODES:  # the offline meta-RL baselines: the data, no model
         if getattr(spec, code) is not None:
             config = {

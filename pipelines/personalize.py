@@ -29,8 +29,9 @@ from lake.errors import LakeError, MissingArtifactError
 from lake.store import Artifact, Lake
 from lake.tensors import load_pt
 from lake.trajectories import read_trajectories
-from pldmm_offline.adaptation import Personalized, PersonalizedEnv
+from pldmm_offline.adaptation import Personalized, PersonalizedEnv, PersonalizedModel
 from pldmm_offline.data import DataError, Transitions
+from pldmm_offline.drift import DriftError, OnlineController, TrackedModel, WindowLatents
 from pldmm_offline.evaluation import EvaluateConfig, Summary, mpc_return
 from pldmm_offline.families import TaskFamily, get_family
 from pldmm_offline.families.base import RewardFn
@@ -218,11 +219,56 @@ def _reward(p: PersonalizedArtifact, reward_fn: RewardFn | None) -> RewardFn | N
     return None if p.model.learns_reward else p.family.reward_fn
 
 
-def mpc_policy(p: PersonalizedArtifact, cfg: EvaluateConfig, reward_fn=None, seed: int = 0):
+def mpc_policy(
+    p: PersonalizedArtifact,
+    cfg: EvaluateConfig,
+    reward_fn=None,
+    seed: int = 0,
+    online: WindowLatents | None = None,
+):
     """The MPC on the personalized model, a fresh planner for one batch of episodes:
-    ``act(obs (E, S) tensor, episodes (E,)) -> actions``."""
+    ``act(obs (E, S) tensor, episodes (E,)) -> actions``. With ``online``, an
+    :class:`~pldmm_offline.drift.OnlineController` (callable the same way) that re-infers the
+    latents from the transitions its consecutive calls reveal."""
+    if online is not None:
+        reward = _reward(p, reward_fn)
+        return OnlineController(
+            tracked(p, online), lambda m: planner_for(cfg, p.family, m, reward, seed)
+        )
     model = p.model.for_planning(cfg.planning_precision)
     return planner_for(cfg, p.family, model, _reward(p, reward_fn), seed).act
+
+
+def online_source(p: PersonalizedArtifact, online: dict | None) -> WindowLatents | None:
+    """``online`` settings as the online task inference of personalized model ``p``."""
+    if online is None:
+        return None
+    unknown = sorted(set(online) - {"window", "every", "prior"})
+    if unknown:
+        raise PipelineError(f"online: unknown settings {unknown} (window, every, prior)")
+    length = getattr(getattr(getattr(p.model, "model", None), "cfg", None), "context_length", 1)
+    try:
+        return WindowLatents(
+            int(online.get("window") or length),
+            int(online.get("every", 1)),
+            float(online.get("prior", 0.0)),
+        )
+    except (DriftError, TypeError, ValueError) as e:
+        raise PipelineError(str(e)) from None
+
+
+def tracked(p: PersonalizedArtifact, online: WindowLatents) -> TrackedModel:
+    """``p``'s model with online task inference; only a meta-model's latents can follow."""
+    if not isinstance(p.model, PersonalizedModel) or p.model.model.cfg.encoder == "oracle":
+        raise PipelineError(
+            f"online task inference needs a meta-model with a context encoder; {p.key} is a "
+            f"{p.info.get('method', 'other')} model"
+        )
+    length = p.model.model.cfg.context_length
+    if online.window < length:
+        raise PipelineError(f"online window {online.window} is shorter than the encoder's "
+                            f"context length L = {length}")  # fmt: skip
+    return TrackedModel(p.model, online)
 
 
 def plan(
@@ -231,9 +277,11 @@ def plan(
     reward_fn: RewardFn | None = None,
     task: dict | None = None,
     seed: int = 0,
+    online: WindowLatents | None = None,
 ) -> dict:
     """MPC returns inside the personalized model (``cfg.mpc_episodes`` episodes from the
-    trajectories' first states) and, for a ``task`` of the family, in its simulator."""
+    trajectories' first states) and, for a ``task`` of the family, in its simulator (with
+    ``online``, re-inferring the latents from those episodes' own transitions)."""
     env = p.env(reward_fn, cfg.max_episode_steps or None)
     returns = []
     for e in range(max(cfg.mpc_episodes, 1)):
@@ -247,16 +295,26 @@ def plan(
         returns.append(total)
     out = {"key": p.key, "model_return": Summary.of(np.array(returns)).to_dict()}
     if task is not None:
+        model = tracked(p, online) if online is not None else None
+        act = (
+            planner_for(cfg, p.family, model, _reward(p, reward_fn), seed_for(seed, 1)).act
+            if model is not None
+            else mpc_policy(p, cfg, reward_fn, seed_for(seed, 1))
+        )
         ret, _ = mpc_return(
             p.family,
             task,
-            mpc_policy(p, cfg, reward_fn, seed_for(seed, 1)),
+            act,
             max(cfg.mpc_episodes, 1),
             max(cfg.mpc_repeats, 1),
             seed_for(seed, 3),
             cfg.max_episode_steps or None,
+            online=model,
         )
         out |= {"task": task, "env_return": ret.to_dict()}
+        if model is not None and online is not None:
+            out["online"] = {"window": online.window, "every": online.every,
+                             "prior": online.prior, "updates": model.updates}  # fmt: skip
     return out
 
 

@@ -44,6 +44,7 @@ class RunResult:
                             "ppo_return",
                             "combo_return",
                             "combo_curve",
+                            "drift",
                         )
                         if f in r
                     },
@@ -111,6 +112,12 @@ def collect_results(lake: Lake, keys: dict[str, StageKey]) -> list[dict]:
                 r[field] = got[field]
                 if f"{stage}_curve" in got:
                     r[f"{stage}_curve"] = got[f"{stage}_curve"]
+    if "drift" in keys:  # the episodes that drift, for the tasks they start from
+        k = keys["drift"]
+        rows = {r["task_id"]: r for r in lake.get(k.kind, k.key).metrics["results"]}
+        for r in results:
+            if r["task_id"] in rows:
+                r["drift"] = rows[r["task_id"]]["drift"]
     for code in OMRL_CODES:  # offline meta-RL baselines: rows' "baselines" by code
         if code in keys:
             k = keys[code]

@@ -41,6 +41,7 @@ from pldmm_offline.behavior import (
 from pldmm_offline.collection import QUALITIES, CollectConfig
 from pldmm_offline.combo import COMBOConfig
 from pldmm_offline.device import DeviceError, parse_device
+from pldmm_offline.drift import DriftConfig, DriftError, drifter_for
 from pldmm_offline.evaluation import EvaluateConfig
 from pldmm_offline.families import TaskFamily, get_family
 from pldmm_offline.families.tasks import TaskSet, TaskSetError, evenly, family_tasks, task_set
@@ -123,6 +124,7 @@ OPTIONAL_SECTIONS: dict[str, type] = {
     "focal": FOCALConfig,
     "macaw": MACAWConfig,
     "merpo": MerPOConfig,
+    "drift": DriftConfig,
 }  # a stage runs when its table is given
 PIPELINE_KEYS = {
     "name": str,
@@ -154,6 +156,7 @@ class PipelineSpec:
     macaw: MACAWConfig | None = None
     merpo: MerPOConfig | None = None
     baselines: BaselinesConfig | None = None
+    drift: DriftConfig | None = None
     tasks: TaskSet | None = None  # [tasks]; None: the family's own split
     # each [baselines] method's resolved configuration, by code
     baseline_models: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -507,6 +510,17 @@ def spec_from_dict(
             code: resolve_method("baselines", code, base, own_setting(code, setting))
             for code in baselines.methods
         }
+    if (drift := configs.get("drift")) is not None:  # a family that cannot drift: one line
+        try:
+            drifter_for(family)
+        except DriftError as e:
+            raise PipelineError(f"[drift]: {e}") from None
+        unknown = sorted(set(drift.to) - set(family.params))
+        if unknown:
+            raise PipelineError(
+                f"[drift].to names {unknown[0]!r}, not a parameter of {family.name!r} "
+                f"(its parameters: {', '.join(family.params)})"
+            )
     if configs["collect"].quality not in QUALITIES:
         raise PipelineError(
             f"[collect].quality {configs['collect'].quality!r} is not one of {sorted(QUALITIES)}"

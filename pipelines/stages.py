@@ -75,6 +75,7 @@ from .context import (
     task_ids,
     task_vector,
 )
+from .drift_stage import stage_drift
 from .errors import PipelineError
 from .policy_stages import stage_combo, stage_omrl, stage_ppo
 from .progress import Reporter
@@ -781,6 +782,7 @@ STAGE_FUNCTIONS: dict[str, Callable[[StageContext, ArtifactWriter], None]] = {
     "evaluate": stage_evaluate,
     "ppo": stage_ppo,
     "combo": stage_combo,
+    "drift": stage_drift,
     **{code: functools.partial(stage_omrl, code) for code in OMRL_CODES},
 }
 assert tuple(STAGE_FUNCTIONS) == STAGES

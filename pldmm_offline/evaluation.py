@@ -260,6 +260,7 @@ def episode_returns(
     max_episode_steps: int | None = None,
     online: OnlineAdaptive | None = None,
     device: torch.device | str = "cpu",
+    make_env: Callable[[Params], gym.Env[Any, Any]] | None = None,
 ) -> np.ndarray:
     """Returns of ``episodes`` real episodes run in parallel under the batched policy ``act``.
 
@@ -270,12 +271,16 @@ def episode_returns(
     seeds (§5.4's repeats) run as one batch, each as it would alone. ``task``: one task for
     every episode, or one per episode (a vector of true envs, so several test tasks' episodes
     run as one batch too). ``act`` gets the observations on ``device`` (the policy's), its
-    actions go back to the CPU for the real envs: the one crossing per step.
+    actions go back to the CPU for the real envs: the one crossing per step. ``make_env``
+    builds each task's env instead of the family (episodes whose task drifts,
+    :func:`pldmm_offline.drift.drifting_envs`).
     """
     tasks = [task] * episodes if isinstance(task, Mapping) else list(task)
     if len(tasks) != episodes:
         raise ValueError(f"{episodes} episodes need {episodes} tasks, got {len(tasks)}")
-    envs = [family.env(t, max_episode_steps) for t in tasks]
+    envs = [
+        make_env(t) if make_env is not None else family.env(t, max_episode_steps) for t in tasks
+    ]
     if isinstance(seed, (int, np.integer)):
         seeds = episode_seeds(int(seed), episodes)
     else:

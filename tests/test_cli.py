@@ -147,8 +147,14 @@ def test_every_pipeline_file_parses():
         assert {setting, f"{setting}_quick"} <= names
     for f in files:
         spec = load_spec(f)
-        # named by their family, but the demo and the baselines side by side (issues 12 and 16)
-        assert spec.family in f.stem or f.stem in ("quickstart", "baselines_quick", "omrl_quick")
+        # named by their family, but the demo, the baselines side by side (issues 12 and 16)
+        # and the drift pipeline
+        assert spec.family in f.stem or f.stem in (
+            "quickstart",
+            "baselines_quick",
+            "omrl_quick",
+            "drift_cartpole",  # issue 28 names it
+        )
 
 
 def test_bench_commands_print_their_json_fields():

@@ -202,3 +202,21 @@ def test_a_folder_of_parquet_files_is_one_system(trained, tmp_path):
     key, _ = personalize(lake, model_key, str(folder))
     p = load_personalized_artifact(lake, key)
     assert p.info["episodes"] == 5 and p.model.num_members == 5
+
+
+def test_plan_online_re_infers_the_latents_in_the_real_episodes(trained):
+    lake, model_key, files, _, _ = trained
+    key, _ = personalize(lake, model_key, str(files[UNSEEN]))
+    small = ["--set", "evaluate.mpc_episodes=2", "--set", "evaluate.candidates=16"]
+    small += ["--set", "evaluate.max_episode_steps=30", "--set", "evaluate.mpc_repeats=1"]
+    r = runner.invoke(app, ["plan", key, "--lake", str(lake.root), "--online"])
+    assert r.exit_code == 2 and "--online needs --task" in r.output
+    r = runner.invoke(app, ["plan", key, "--lake", str(lake.root), "--task", f"force={UNSEEN}",
+                            "--online", "--window", "4", *small])  # fmt: skip
+    assert r.exit_code == 2 and "shorter than the encoder's context length L = 8" in r.output
+    r = runner.invoke(app, ["plan", key, "--lake", str(lake.root), "--task", f"force={UNSEEN}",
+                            "--online", "--window", "12", "--every", "2", *small])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["online"]["window"] == 12 and doc["online"]["every"] == 2
+    assert doc["online"]["updates"] > 0 and doc["env_return"]["mean"] >= 1
