@@ -390,8 +390,8 @@ class Lake:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = final.parent / unique_name(TMP, key)
         tmp.mkdir()
-        writer = ArtifactWriter(tmp)
-        try:
+        try:  # the sentinel too: a disk that cannot take it leaves no empty folder behind
+            writer = ArtifactWriter(tmp)
             yield writer
             writer.seal()
             files = {}

@@ -56,7 +56,6 @@ import json
 import math
 import os
 import time
-import tomllib
 import typing
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -66,7 +65,7 @@ from lake.limits import limit
 
 from .cache import OMRL_CODES, STAGES, StageKey, plan
 from .errors import PipelineError
-from .spec import OPTIONAL_SECTIONS, SECTIONS, PipelineSpec, spec_from_dict
+from .spec import OPTIONAL_SECTIONS, SECTIONS, PipelineSpec, parse_toml, spec_from_dict
 
 # the sections a repeat reseeds
 MODEL_SIDE = ("train", "adapt", "evaluate", "ppo", "combo", *OMRL_CODES)
@@ -107,14 +106,14 @@ def _merge(base: dict, over: dict) -> dict:
 
 
 def _read_toml(path: Path, what: str) -> dict:
+    """A sweep or base file, read by the pipelines' one TOML reader (its caps included)."""
     try:
-        return tomllib.loads(path.read_text())
+        text = path.read_text()
     except FileNotFoundError:
         raise PipelineError(f"{what} {str(path)!r} not found") from None
     except (OSError, UnicodeDecodeError) as e:
         raise PipelineError(f"cannot read {what} {str(path)!r}: {e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise PipelineError(f"malformed {what} {str(path)!r}: {e}") from None
+    return parse_toml(text, f"{what} {str(path)!r}")
 
 
 def _seeded_sections(doc: dict) -> list[str]:

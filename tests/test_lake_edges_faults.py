@@ -204,14 +204,7 @@ def test_an_export_that_cannot_write_is_one_line_and_leaves_nothing(imported, tm
     assert os.listdir(out) == []  # its staging folder is gone
 
 
-SENTINEL_GAP = pytest.mark.xfail(
-    strict=True,
-    reason="lake/store.py Lake.commit writes the writer's sentinel (ArtifactWriter()) before "
-    "its try block, so a failed sentinel write leaves an empty .tmp- folder (owned elsewhere)",
-)
-
-
-@pytest.mark.parametrize("fsize", [2000, pytest.param(8, marks=SENTINEL_GAP, id="sentinel")])
+@pytest.mark.parametrize("fsize", [2000, pytest.param(8, id="sentinel")])
 def test_an_import_that_cannot_write_is_one_line_and_commits_nothing(
     tmp_path,
     episodes,  # noqa: F811

@@ -268,3 +268,15 @@ def test_a_setting_axis_moves_the_preset_with_the_family(tmp_path, tiny_doc):
     (cell,) = sweep.cells
     assert cell.doc["pipeline"]["preset"] == "cartpole_length"
     assert cell.spec.family == "cartpole_length"
+
+
+def test_a_sweep_file_nested_too_deeply_is_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.app import app
+
+    deep = tmp_path / "deep.toml"
+    deep.write_text('[sweep]\nname = "deep"\n[axes]\nseed = ' + "[" * 5000 + "]" * 5000 + "\n")
+    res = CliRunner().invoke(app, ["sweep", "plan", str(deep)])
+    assert res.exit_code == 2
+    assert "nested too deeply" in res.output and len(res.output.strip().splitlines()) == 1
