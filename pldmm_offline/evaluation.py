@@ -17,7 +17,7 @@ import torch
 
 from .adaptation import Personalized
 from .families import Params, TaskFamily
-from .planning import EpisodeModels
+from .planning import CEMConfig, EpisodeModels
 from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
 
 
@@ -37,10 +37,10 @@ class EvaluateConfig(RangedConfig):
     mpc_repeats: int = 5  # §5.4
     candidates: int = 0  # MPC candidates C (§4.3); 0: the planner's default (1000 RS, 200 CEM)
     horizon: int = 0  # MPC horizon h; 0: the planner's default (50 RS, 30 CEM)
-    elites: int = 50  # CEM only (continuous actions)
-    iterations: int = 5  # CEM only
-    init_std: float = 0.5  # CEM only: σ₀ in units of the action box's half-width
-    smoothing: float = 0.0  # CEM only: 0 refits to the elites outright (PerSim)
+    elites: int = CEMConfig.elites  # CEM only (continuous actions); PerSim's, as the rest
+    iterations: int = CEMConfig.iterations  # CEM only
+    init_std: float = CEMConfig.init_std  # CEM only: σ₀ in units of the box's half-width
+    smoothing: float = CEMConfig.smoothing  # CEM only: 0 refits to the elites outright
     warm_start: bool = True  # the previous plan, shifted, seeds the next (PerSim; both planners)
     ceiling: bool = False  # also plan with the family's true dynamics (``ceiling_return``)
     planning_precision: Literal["fp32", "bf16"] = "fp32"  # the planner's decoder copy

@@ -27,6 +27,7 @@ from functools import cache
 from typing import Any
 
 from . import paper
+from .planning import CEMConfig, RandomShootingConfig
 
 Document = dict[str, dict[str, Any]]  # {section: {field: value}}, as a pipeline file
 
@@ -97,25 +98,23 @@ def _setting_values(table: int, column: str) -> Document:
 
 # The paper plans "with the MPC of PerSim" (§5.4): PerSim's planner settings per action space
 # (run.py and mpc/mpc.py of AbdullahO/PerSim), as [evaluate] fields
+_RS, _CEM = RandomShootingConfig(), CEMConfig()  # PerSim's settings live in planning.py, once
 PLANNER_PRESETS: dict[str, Preset] = {
     "random_shooting": Preset(
-        {"evaluate": {"candidates": 1000, "horizon": 50}},
-        "PerSim's discrete MPC for MountainCar and CartPole: 1000 candidates, horizon 50, the "
-        "previous best plan carried over",
+        {"evaluate": {"candidates": _RS.candidates, "horizon": _RS.horizon}},
+        f"PerSim's discrete MPC for MountainCar and CartPole: {_RS.candidates} candidates, "
+        f"horizon {_RS.horizon}, the previous best plan carried over",
     ),
     "cem": Preset(
         {
             "evaluate": {
-                "candidates": 200,
-                "horizon": 30,
-                "elites": 50,
-                "iterations": 5,
-                "init_std": 0.5,
-                "smoothing": 0.0,
+                k: getattr(_CEM, k)
+                for k in ("candidates", "horizon", "elites", "iterations", "init_std", "smoothing")
             }
         },
-        "PerSim's CEM for HalfCheetah: 200 candidates, horizon 30, 50 elites, 5 iterations, "
-        "sigma0 0.5, warm-started from the previous solution",
+        f"PerSim's CEM for HalfCheetah: {_CEM.candidates} candidates, horizon {_CEM.horizon}, "
+        f"{_CEM.elites} elites, {_CEM.iterations} iterations, sigma0 {_CEM.init_std}, "
+        "warm-started from the previous solution",
         {"evaluate.init_std": "sigma0 in units of the box's half-width (PerSim: 0.5 on [-1, 1])"},
     ),
 }

@@ -44,18 +44,25 @@ class OfflineMetaPolicy(Protocol):
     def state_dict(self) -> dict[str, Any]: ...
 
 
+CODES: tuple[str, ...] = ("focal", "macaw", "merpo")  # the one list of codes: methods()'s keys,
+# each a pipeline stage and table of that name (pipelines.cache.OMRL_CODES is this tuple)
+
+
 def methods() -> dict[str, tuple[type, Callable[[Sequence[Batch], Any], OfflineMetaPolicy]]]:
-    """The offline meta-RL baselines by code: (config dataclass, constructor from the training
-    tasks' batches and that config). The pipeline section of each is ``[CODE]``."""
+    """The offline meta-RL baselines by code (:data:`CODES`): (config dataclass, constructor
+    from the training tasks' batches and that config). The pipeline section of each is
+    ``[CODE]``."""
     from .focal import FOCAL, FOCALConfig
     from .macaw import MACAW, MACAWConfig
     from .merpo import MerPO, MerPOConfig
 
-    return {
+    found = {
         "focal": (FOCALConfig, FOCAL),
         "macaw": (MACAWConfig, MACAW),
         "merpo": (MerPOConfig, MerPO),
     }
+    assert tuple(found) == CODES
+    return found
 
 
 class Resumable:
