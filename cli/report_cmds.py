@@ -73,6 +73,8 @@ def report(
     evals, datasets = _keys(files or [])
     opened = [open_lake(uri, create=False) for uri in (lakes or [DEFAULT_LAKE])]
     rep = build(read_lakes(opened), out_dir, evals, datasets, formats)
+    for line in rep.skipped:
+        typer.echo(f"warning: {line}", err=True)
     n = rep.counts
     typer.echo(
         f"report: {out_dir} ({rep.rows} numbers, {len(rep.figures)} figures; cells within "

@@ -117,8 +117,22 @@ def _variant(length: int | None, beta: float | None) -> str:
     return ",".join(parts)
 
 
-def runs(lake: Lake | LakeSet, keys: set[str] | None = None) -> list[Run]:
-    """The evaluate artifacts of ``lake`` (only those in ``keys`` if given), with their inputs."""
+MALFORMED = (KeyError, TypeError, ValueError, AttributeError, IndexError)  # what a bad manifest
+# or results row raises when read: the artifact is skipped with one line, the report goes on
+
+
+def _skip(skipped: list[str] | None, art: Artifact, e: BaseException) -> None:
+    line = f"skipped {art.kind}/{art.key}: malformed ({type(e).__name__}: {e})"
+    if skipped is None:
+        raise PipelineError(line) from None
+    skipped.append(line)
+
+
+def runs(
+    lake: Lake | LakeSet, keys: set[str] | None = None, skipped: list[str] | None = None
+) -> list[Run]:
+    """The evaluate artifacts of ``lake`` (only those in ``keys`` if given), with their inputs;
+    a malformed one is named in ``skipped`` (if given, else refused) and left out."""
     policies: dict[tuple[str, str], Artifact] = {}
     for art in lake.list("policies"):
         stage = art.manifest.get("inputs", {}).get("stage")
@@ -131,23 +145,28 @@ def runs(lake: Lake | LakeSet, keys: set[str] | None = None) -> list[Run]:
             continue
         if "results" not in art.metrics:
             continue
-        setting, data = setting_of(lake, art)
-        adapt_key = art.manifest["inputs"]["upstream"].get("adapt")
-        adapt = _get(lake, "adapted", adapt_key)
-        train_key = adapt.manifest["inputs"]["upstream"].get("train") if adapt else None
-        train = _get(lake, "models", train_key)
-        cfg = train.manifest["inputs"]["config"] if train else {}
-        model, train_cfg = cfg.get("model", {}), cfg.get("train", {})
-        trained = get_method(model.get("encoder", PLDMM.code))  # the registry, not a string
-        method = "pldmm" if trained is PLDMM else trained.code
-        length, beta = model.get("context_length"), model.get("beta")
-        found = {s: policies[s, adapt_key] for s in ("ppo", "combo") if (s, adapt_key) in policies}
-        variant = _variant(length, beta)
-        seed = train_cfg.get("seed")
-        out.append(
-            Run(art, setting, data, method, variant, length, beta, seed, train, adapt, found)
-        )
+        try:
+            out.append(_run(lake, art, policies))
+        except MALFORMED as e:
+            _skip(skipped, art, e)
     return out
+
+
+def _run(lake: Lake | LakeSet, art: Artifact, policies: dict[tuple[str, str], Artifact]) -> Run:
+    setting, data = setting_of(lake, art)
+    adapt_key = art.manifest["inputs"]["upstream"].get("adapt")
+    adapt = _get(lake, "adapted", adapt_key)
+    train_key = adapt.manifest["inputs"]["upstream"].get("train") if adapt else None
+    train = _get(lake, "models", train_key)
+    cfg = train.manifest["inputs"]["config"] if train else {}
+    model, train_cfg = cfg.get("model", {}), cfg.get("train", {})
+    trained = get_method(model.get("encoder", PLDMM.code))  # the registry, not a string
+    method = "pldmm" if trained is PLDMM else trained.code
+    length, beta = model.get("context_length"), model.get("beta")
+    found = {s: policies[s, adapt_key] for s in ("ppo", "combo") if (s, adapt_key) in policies}
+    variant = _variant(length, beta)
+    seed = train_cfg.get("seed")
+    return Run(art, setting, data, method, variant, length, beta, seed, train, adapt, found)
 
 
 def _dynamic_index(setting: str, param: float) -> int | None:
@@ -189,50 +208,73 @@ def _paper_readings(run: Run) -> dict[str, dict[str, dict]]:
     return out
 
 
-def gather(lake: Lake | LakeSet, keys: set[str] | None = None) -> list[dict]:
-    """Every number of every run in long form (:data:`COLUMNS`)."""
+def gather(
+    lake: Lake | LakeSet,
+    keys: set[str] | None = None,
+    found: list[Run] | None = None,
+    skipped: list[str] | None = None,
+) -> list[dict]:
+    """Every number of every run (``found``, default :func:`runs`) in long form
+    (:data:`COLUMNS`); a run whose rows are malformed is named in ``skipped`` and left out."""
+    return readable(runs(lake, keys, skipped) if found is None else found, skipped)[1]
+
+
+def readable(found: list[Run], skipped: list[str] | None) -> tuple[list[Run], list[dict]]:
+    """The runs whose rows read, and those rows; the others are named in ``skipped``."""
+    ok: list[Run] = []
     rows: list[dict] = []
-    for run in runs(lake, keys):
-        policy_rows = {
-            stage: {r["task_id"]: r for r in (_json(art, "results.json") or [])}
-            for stage, art in run.policies.items()
+    for run in found:
+        try:
+            rows += _rows_of(run)
+        except MALFORMED as e:
+            _skip(skipped, run.evaluate, e)
+            continue
+        ok.append(run)
+    return ok, rows
+
+
+def _rows_of(run: Run) -> list[dict]:
+    rows: list[dict] = []
+    policy_rows = {
+        stage: {r["task_id"]: r for r in (_json(art, "results.json") or [])}
+        for stage, art in run.policies.items()
+    }
+    readings = _paper_readings(run)
+    created = run.evaluate.manifest.get("created")
+    # §5.3's episodes behind every error row
+    errors = run.evaluate.manifest["inputs"].get("config", {}).get("prediction_repeats")
+    for r in run.evaluate.metrics["results"]:
+        base = {
+            "setting": run.setting,
+            "data": run.data,
+            "variant": run.variant,
+            "task_id": r["task_id"],
+            "dynamic_index": _dynamic_index(run.setting, float(r["param"])),
+            "param": float(r["param"]),
+            "in_range": bool(r["in_range"]),
+            "seed": run.seed,
+            "key": run.evaluate.key,
+            "created": created,
         }
-        readings = _paper_readings(run)
-        created = run.evaluate.manifest.get("created")
-        # §5.3's episodes behind every error row
-        errors = run.evaluate.manifest["inputs"].get("config", {}).get("prediction_repeats")
-        for r in run.evaluate.metrics["results"]:
-            base = {
-                "setting": run.setting,
-                "data": run.data,
-                "variant": run.variant,
-                "task_id": r["task_id"],
-                "dynamic_index": _dynamic_index(run.setting, float(r["param"])),
-                "param": float(r["param"]),
-                "in_range": bool(r["in_range"]),
-                "seed": run.seed,
-                "key": run.evaluate.key,
-                "created": created,
-            }
-            models = {run.method: r}
-            if isinstance(r.get("oracle"), dict):
-                models["oracle"] = r["oracle"]
-            for code, fields in (r.get("baselines") or {}).items():
-                models[code] = fields
-            for method, fields in models.items():
-                for metric, s in _summaries(fields).items():
-                    returns = fields.get("mpc_returns", []) if metric == "return" else None
-                    rows.append(_row(base, method, metric, s, returns, errors))
-            if isinstance(r.get("ceiling_return"), dict):
-                s, returns = r["ceiling_return"], r.get("ceiling_returns", [])
-                rows.append(_row(base, "ceiling", "return", s, returns, errors))
-            for method, s in readings.get(r["task_id"], {}).items():
-                rows.append(_row(base, method, "prediction_error_reading", s, None, errors))
-            for stage, by_task in policy_rows.items():
-                row = by_task.get(r["task_id"], {})
-                if isinstance(p := row.get(f"{stage}_return"), dict):
-                    returns = row.get(f"{stage}_returns", [])
-                    rows.append(_row(base, f"{run.method}_{stage}", "return", p, returns, errors))
+        models = {run.method: r}
+        if isinstance(r.get("oracle"), dict):
+            models["oracle"] = r["oracle"]
+        for code, fields in (r.get("baselines") or {}).items():
+            models[code] = fields
+        for method, fields in models.items():
+            for metric, s in _summaries(fields).items():
+                returns = fields.get("mpc_returns", []) if metric == "return" else None
+                rows.append(_row(base, method, metric, s, returns, errors))
+        if isinstance(r.get("ceiling_return"), dict):
+            s, returns = r["ceiling_return"], r.get("ceiling_returns", [])
+            rows.append(_row(base, "ceiling", "return", s, returns, errors))
+        for method, s in readings.get(r["task_id"], {}).items():
+            rows.append(_row(base, method, "prediction_error_reading", s, None, errors))
+        for stage, by_task in policy_rows.items():
+            row = by_task.get(r["task_id"], {})
+            if isinstance(p := row.get(f"{stage}_return"), dict):
+                returns = row.get(f"{stage}_returns", [])
+                rows.append(_row(base, f"{run.method}_{stage}", "return", p, returns, errors))
     return rows
 
 

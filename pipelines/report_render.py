@@ -49,6 +49,7 @@ class Report:
     rows: int
     seconds: float
     provenance: dict[str, str] = dataclasses.field(default_factory=dict)  # evaluate key -> line
+    skipped: list[str] = dataclasses.field(default_factory=list)  # malformed artifacts left out
 
 
 # ----- figures ----------------------------------------------------------------------------
@@ -56,6 +57,9 @@ def _plt():
     import matplotlib
 
     matplotlib.use("Agg")
+    # every label is text from a lake (a family's name, a task id): never parsed as mathtext,
+    # so "$\\nosuchcommand{$" is drawn as written rather than failing the figure
+    matplotlib.rcParams["text.parse_math"] = False
     import matplotlib.pyplot as plt
 
     return plt
@@ -492,8 +496,8 @@ def build(
     out.mkdir(parents=True, exist_ok=True)
     figures_dir = out / "figures"
     figures_dir.mkdir(exist_ok=True)
-    found = rp.runs(lake, keys)
-    rows = rp.gather(lake, keys)
+    skipped: list[str] = []  # malformed artifacts, one line each (the report goes on)
+    found, rows = rp.readable(rp.runs(lake, keys, skipped), skipped)
     latents = rp.latent_sets(lake, found)
     tables = rp.paper_tables(lake, rows, datasets)
     figures = [
@@ -506,7 +510,7 @@ def build(
     _parquet(rows, out / "results.parquet")
     decided = cl.decide(rows, found)
     prov = {run.evaluate.key: rp.provenance_line(run) for run in found}
-    rep = Report(out, tables, decided, rp.summary(tables), figures, len(rows), 0.0, prov)
+    rep = Report(out, tables, decided, rp.summary(tables), figures, len(rows), 0.0, prov, skipped)
     rep = Report(**{**rep.__dict__, "seconds": time.perf_counter() - t0})
     if "md" in formats:
         (out / "report.md").write_text(_markdown(rep))

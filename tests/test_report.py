@@ -205,3 +205,27 @@ def test_a_run_of_one_repeat_reports_the_spread_of_its_episodes_not_zero(report_
         assert results[r["task_id"]]["mpc_return"]["std"] == 0  # one repeat's mean: no spread
         assert r["std"] == pytest.approx(np.std(episodes))  # the report: its episodes' spread
     assert any(r["std"] > 0 for r in rows)  # and the episodes did differ
+
+
+def test_a_malformed_artifact_is_skipped_with_one_line_and_text_is_never_mathtext(
+    report_dir, tmp_path
+):
+    import json
+
+    lake, _ = report_dir
+    copy_root = tmp_path / "lake"
+    shutil.copytree(lake.root, copy_root)
+    ev = Lake(copy_root).list("evals")[0]
+    manifest = json.loads((ev.path / "_manifest.json").read_text())
+    manifest["inputs"]["config"]["family"] = "$\\nosuchcommand{$"  # a formula to matplotlib
+    (ev.path / "_manifest.json").write_text(json.dumps(manifest))
+    out = tmp_path / "out"
+    res = runner.invoke(app, ["report", "--lake", str(copy_root), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert (out / "index.html").is_file() and list((out / "figures").glob("*.png"))
+    del manifest["metrics"]["results"][0]["param"]  # a results row without its parameter
+    (ev.path / "_manifest.json").write_text(json.dumps(manifest))
+    res = runner.invoke(app, ["report", "--lake", str(copy_root), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    warnings = [line for line in res.stderr.splitlines() if line.startswith("warning:")]
+    assert warnings == [f"warning: skipped evals/{ev.key}: malformed (KeyError: 'param')"]
