@@ -56,7 +56,7 @@ def methods() -> dict[str, tuple[type, Callable[[Sequence[Batch], Any], OfflineM
     from .macaw import MACAW, MACAWConfig
     from .merpo import MerPO, MerPOConfig
 
-    found = {
+    found: dict[str, tuple[type, Callable[[Sequence[Batch], Any], OfflineMetaPolicy]]] = {
         "focal": (FOCALConfig, FOCAL),
         "macaw": (MACAWConfig, MACAW),
         "merpo": (MerPOConfig, MerPO),
