@@ -432,3 +432,47 @@ def bench_plan(
         returns = episode_returns(fam, task, planner.act, ceiling_episodes, seed=i)
         result[f"ceiling_return_test-{i:02d}"] = [float(r) for r in returns]
     print_json(result) if as_json else print_metrics(f"bench plan {setting}", result)
+
+
+def _sizes(text: str, what: str) -> list[int]:
+    try:
+        sizes = [int(float(x)) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise PipelineError(f"--{what}: expected comma-separated counts, got {text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise PipelineError(f"--{what}: expected counts >= 1, got {text!r}")
+    return sizes
+
+
+@bench_app.command("scale")
+@guarded
+def bench_scale(
+    artifacts: Annotated[
+        str, typer.Option(help="Lake sizes (artifacts), comma-separated; empty: skip.")
+    ] = "1000,10000",
+    transitions: Annotated[
+        str, typer.Option(help="Training set sizes (transitions), comma-separated; empty: skip.")
+    ] = "100000,1000000,10000000",
+    cells: Annotated[
+        str, typer.Option(help="Sweep sizes (cells), comma-separated; empty: skip.")
+    ] = "1000,10000",
+    steps: Annotated[int, typer.Option(help="Timed training steps per size.")] = 30,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """How ls/verify/gc/a cached run, training and sweep planning grow with the work: each
+    figure beside its ratio to the smallest size (pipelines/scale_bench.py)."""
+    from pipelines.scale_bench import lake_scale, sweep_scale, train_scale
+
+    result: dict[str, Any] = {}
+    if artifacts:
+        result["lake"] = lake_scale(_sizes(artifacts, "artifacts"))
+    if transitions:
+        result["train"] = train_scale(_sizes(transitions, "transitions"), steps)
+    if cells:
+        result["sweep"] = sweep_scale(_sizes(cells, "cells"))
+    if as_json:
+        print_json(result)
+        return
+    for part, rows in result.items():
+        for r in rows:
+            print_metrics(f"bench scale: {part}", r)

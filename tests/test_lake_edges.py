@@ -437,3 +437,21 @@ def test_the_sweep_cell_cap_can_be_lowered(tmp_path, monkeypatch):
     r = runner.invoke(app, ["sweep", "plan", str(small)])
     assert r.exit_code == 2 and "over the cap of 2 (sweep cells" in r.stderr, r.output
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_scale_benchmark_runs_at_a_tiny_size():
+    from typer.testing import CliRunner
+
+    from cli.app import app
+
+    sizes = ["--artifacts", "12,24", "--transitions", "2000,4000", "--cells", "3,6"]
+    res = CliRunner().invoke(app, ["bench", "scale", *sizes, "--steps", "2", "--json"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert [r["artifacts"] for r in doc["lake"]] == [12, 24]
+    assert doc["lake"][1]["work_ratio"] == 2.0 and doc["lake"][0]["verify_s_ratio"] == 1.0
+    assert [r["transitions"] for r in doc["train"]] == [2000, 4000]
+    assert doc["train"][1]["data_mib_ratio"] == pytest.approx(2.0, rel=0.01)
+    assert [r["cells"] for r in doc["sweep"]] == [3, 6] and doc["sweep"][1]["units"] > 6
+    bad = CliRunner().invoke(app, ["bench", "scale", "--artifacts", "0"])
+    assert bad.exit_code == 2 and "counts >= 1" in bad.output
