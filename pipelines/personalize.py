@@ -35,7 +35,7 @@ from pldmm_offline.drift import DriftError, OnlineController, TrackedModel, Wind
 from pldmm_offline.evaluation import EvaluateConfig, Summary, mpc_return
 from pldmm_offline.families import TaskFamily, get_family
 from pldmm_offline.families.base import RewardFn
-from pldmm_offline.inference import TaskInference, get_method
+from pldmm_offline.inference import OneHotMethod, OracleMethod, TaskInference, get_method
 from pldmm_offline.ppo import PPOConfig, train_ppo_in_model
 
 from .cache import family_identity, stage_key
@@ -259,7 +259,8 @@ def online_source(p: PersonalizedArtifact, online: dict | None) -> WindowLatents
 
 def tracked(p: PersonalizedArtifact, online: WindowLatents) -> TrackedModel:
     """``p``'s model with online task inference; only a meta-model's latents can follow."""
-    if not isinstance(p.model, PersonalizedModel) or p.model.model.cfg.encoder == "oracle":
+    reads_labels = isinstance(get_method(p.info["method"]), OracleMethod | OneHotMethod)
+    if not isinstance(p.model, PersonalizedModel) or reads_labels:  # no context to re-read
         raise PipelineError(
             f"online task inference needs a meta-model with a context encoder; {p.key} is a "
             f"{p.info.get('method', 'other')} model"

@@ -24,8 +24,11 @@ from pldmm_offline.families import get_family, register_family
 
 
 def _timing(key: str) -> bool:
-    """Wall-clock facts in a manifest: its creation time, timings, durations and speeds."""
-    return key in ("created", "seconds", "timing") or key.endswith(("_seconds", "_per_s"))
+    """Wall-clock facts in a manifest: its creation time, timings, durations and speeds, and
+    its provenance (when, where and by which command it was made: never identity)."""
+    return key in ("created", "seconds", "timing", "provenance") or key.endswith(
+        ("_seconds", "_per_s")
+    )
 
 
 PPO = {

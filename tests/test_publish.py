@@ -52,15 +52,16 @@ def _parquet_rows(folder: Path) -> list[tuple]:
 
 
 def test_the_report_from_the_published_lake_alone_has_the_same_numbers(source, tmp_path, tiny_doc):
-    toml = _pipeline_file(tmp_path, tiny_doc)
-    before = _cli("report", "--lake", str(source), "--out", str(tmp_path / "r0"))
+    toml = _pipeline_file(tmp_path, tiny_doc)  # the session lake holds other tests' runs too
+    before = _cli("report", str(toml), "--lake", str(source), "--out", str(tmp_path / "r0"))
     assert before.exit_code == 0, before.output
     # a rule that leaves the datasets' transitions and the model out (files over 4 KB)
     res = _cli("lake", "publish", str(toml), "--lake", str(source), "--to",
                str(tmp_path / "results"), "--max-file-mb", "0.004")  # fmt: skip
     assert res.exit_code == 0, res.output
     shutil.rmtree(source)
-    after = _cli("report", "--lake", str(tmp_path / "results"), "--out", str(tmp_path / "r1"))
+    after = _cli("report", str(toml), "--lake", str(tmp_path / "results"), "--out",
+                 str(tmp_path / "r1"))  # fmt: skip
     assert after.exit_code == 0, after.output
     assert _parquet_rows(tmp_path / "r1") == _parquet_rows(tmp_path / "r0")
     assert (tmp_path / "r1" / "claims.md").read_text() == (
@@ -137,16 +138,20 @@ def test_every_artifact_records_its_provenance(tiny_run):
         assert a.manifest["timing"]["seconds"] >= 0
 
 
-def test_the_report_on_two_lakes_counts_a_key_once_and_shows_provenance(source, tmp_path):
-    src = Lake(source)
-    publish(src, open_published(tmp_path / "results"), src.list("evals"))
-    one = _cli("report", "--lake", str(source), "--out", str(tmp_path / "a"))
-    two = _cli("report", "--lake", str(tmp_path / "results"), "--lake", str(source), "--out",
-               str(tmp_path / "b"))  # fmt: skip
+def test_the_report_on_two_lakes_counts_a_key_once_and_shows_provenance(
+    source, tmp_path, tiny_doc
+):
+    from pipelines.spec import spec_from_dict
+
+    src, toml = Lake(source), str(_pipeline_file(tmp_path, tiny_doc))
+    key = plan(spec_from_dict(tiny_doc))["evaluate"].key
+    publish(src, open_published(tmp_path / "results"), [src.get("evals", key)])
+    one = _cli("report", toml, "--lake", str(source), "--out", str(tmp_path / "a"))
+    two = _cli("report", toml, "--lake", str(tmp_path / "results"), "--lake", str(source),
+               "--out", str(tmp_path / "b"))  # fmt: skip
     assert one.exit_code == 0 and two.exit_code == 0, two.output
     assert _parquet_rows(tmp_path / "a") == _parquet_rows(tmp_path / "b")
     page = (tmp_path / "b" / "index.html").read_text()
-    key = src.list("evals")[0].key
     assert f"title='seed 0: evals/{key} · created" in page
     assert "command: " in page
     assert f"* evals/{key} · created" in (tmp_path / "b" / "report.md").read_text()
