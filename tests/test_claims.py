@@ -177,8 +177,11 @@ def test_docs_claims_md_is_what_the_report_regenerates_from_results(tmp_path):
     if not results.is_dir():
         pytest.skip("no results/ in this checkout")
     committed = (REPO / "docs" / "claims.md").read_text()
-    build(Lake(results, create=False), tmp_path, formats=("md",))
+    from cli.report_cmds import _keys
+
+    evals, datasets = _keys([REPO / "pipelines" / "sweeps" / "claims.toml"])  # the protocol's
+    build(Lake(results, create=False), tmp_path, evals, datasets, formats=("md",))
     assert (tmp_path / "claims.md").read_text() == committed, (
-        "docs/claims.md is out of date: pldmm report --lake results --out R --format md, "
-        "then copy R/claims.md to docs/claims.md"
+        "docs/claims.md is out of date: pldmm report pipelines/sweeps/claims.toml --lake "
+        "results --out R --format md, then copy R/claims.md to docs/claims.md"
     )
