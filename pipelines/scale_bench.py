@@ -10,10 +10,13 @@ work well above 10):
   (:meth:`~lake.store.Lake.list`), ``lake verify`` (every file re-hashed, every lineage
   checked), ``lake gc --dry-run`` (:meth:`~lake.store.Lake.garbage`), a key lookup by prefix
   (what ``pldmm metrics KEY`` does) and a fully cached ``pldmm run`` of the tiny pipeline.
-* **train**: steps/s and peak resident memory of the meta-model's training on T synthetic
-  transitions (CartPole-shaped chained random walks, 200-step episodes), each size in a fresh
-  process, beside the dataset's own bytes: memory must grow no faster than the data, and the
-  steps/s must not fall with T (a batch is sampled by index, never by copying the dataset).
+  The lake timings are the fastest of three calls.
+* **train**: steps/s of the meta-model's training on T synthetic transitions (CartPole-shaped
+  chained random walks, 200-step episodes, continuous actions), each size in a fresh process,
+  and the resident memory that the dataset and the trainer add (``VmRSS`` after the timed
+  steps less before the data), beside the dataset's own bytes: memory must grow no faster than
+  the data, and the steps/s must not fall with T (a batch is sampled by index, never by
+  copying the dataset).
 * **sweep**: seconds of ``pldmm sweep plan``'s expansion (load the file, build every cell's
   spec and keys, the distinct units) for C cells.
 """
@@ -48,10 +51,25 @@ TINY = {  # the tests' tiny pipeline (tests/conftest.py): a real one whose stage
 }  # fmt: skip
 
 
-def _seconds(fn) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
+def _seconds(fn, repeats: int = 3) -> float:
+    """The fastest of ``repeats`` calls (the least disturbed by other work on the machine)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _rss_mib() -> float:
+    """This process's resident memory now (Linux ``VmRSS``; the peak where it is unreadable)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _with_ratios(rows: list[dict], size: str, fields: Sequence[str]) -> list[dict]:
@@ -102,11 +120,11 @@ def _train_in_process(transitions: int, steps: int, queue: Any) -> None:
     from pldmm_offline.training import TrainConfig, Trainer, build_model
 
     torch.set_num_threads(1)
-    rss_start = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the imports
+    rss_start = _rss_mib()  # the imports
     length = 200
     data = synthetic_transitions(4, 1, episodes=max(1, transitions // length), length=length)
     data_bytes = sum(v.nbytes for v in vars(data).values() if hasattr(v, "nbytes"))
-    rss_data = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss_data = _rss_mib()
     cfg = MetaModelConfig(latent_dim=20, decoder_width=200)
     model = build_model(data, 1, cfg, seed=0)
     trainer = Trainer(PLDMM, model, data, TrainConfig(seed=0), "cpu")
@@ -115,11 +133,12 @@ def _train_in_process(transitions: int, steps: int, queue: Any) -> None:
     for _ in range(steps):
         trainer.train_step()
     rate = steps / (time.perf_counter() - t0)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    now = _rss_mib()
     queue.put({
         "transitions": len(data.obs), "data_mib": data_bytes / 2**20, "steps_per_s": rate,
-        "rss_after_data_mib": rss_data, "peak_rss_mib": peak,
-        "growth_mib": peak - rss_start,  # what the data and the training added to the imports
+        "data_rss_mib": rss_data - rss_start,  # the dataset in memory, as loaded
+        "growth_mib": now - rss_start,  # the dataset and the trainer (its tensors, the model)
+        "growth_per_data": (now - rss_start) / (data_bytes / 2**20),
     })  # fmt: skip
 
 
