@@ -40,7 +40,8 @@ from .runner import run_pipeline
 from .spec import spec_from_dict
 from .sweep import load_sweep, units_of
 
-TINY: dict[str, dict[str, Any]] = {  # the tests' tiny pipeline (tests/conftest.py): a real one whose stages take seconds
+# the tests' tiny pipeline (tests/conftest.py): a real one whose stages take seconds
+TINY: dict[str, dict[str, Any]] = {
     "pipeline": {"name": "scale", "family": "cartpole_force", "seed": 0},
     "behavior": {"timesteps": 300, "eval_episodes": 2},
     "collect": {"quality": "eps20", "train_trajectories": 4, "test_trajectories": 2},
