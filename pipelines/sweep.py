@@ -323,9 +323,16 @@ class Executor(typing.Protocol):
 
 
 def threads_per_worker(jobs: int, cores: int | None = None) -> int:
-    """Torch threads per worker so that ``jobs`` × threads ≤ cores (at least 1)."""
+    """Torch threads per worker so that ``jobs`` × threads ≤ cores (at least 1), and no more
+    than the driver's ``OMP_NUM_THREADS`` where it is set (``OMP_NUM_THREADS=1 pldmm sweep
+    run ...``: a background run that leaves the other cores to other work)."""
     cores = cores or os.cpu_count() or 1
-    return max(1, cores // max(1, jobs))
+    threads = max(1, cores // max(1, jobs))
+    try:
+        cap = int(os.environ.get("OMP_NUM_THREADS", "0"))
+    except ValueError:
+        cap = 0
+    return min(threads, cap) if cap > 0 else threads
 
 
 def _init_worker(threads: int) -> None:

@@ -280,3 +280,14 @@ def test_a_sweep_file_nested_too_deeply_is_one_line(tmp_path):
     res = CliRunner().invoke(app, ["sweep", "plan", str(deep)])
     assert res.exit_code == 2
     assert "nested too deeply" in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def test_workers_take_no_more_threads_than_the_driver_is_given(monkeypatch):
+    from pipelines.sweep import threads_per_worker
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert threads_per_worker(1, cores=8) == 8 and threads_per_worker(3, cores=8) == 2
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # a background run beside other work
+    assert threads_per_worker(1, cores=8) == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "16")  # never more than the cores allow
+    assert threads_per_worker(2, cores=8) == 4
