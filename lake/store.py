@@ -327,6 +327,10 @@ class Lake:
         problems = manifest_problems(a.kind, a.key, a.manifest)
         if problems:
             return problems
+        if a.path.is_symlink() or not a.path.resolve().is_relative_to(
+            self.root.resolve() / a.kind
+        ):  # its files are not the lake's: never read through it (verify names which)
+            return [f"{a.kind}/{a.key}: the artifact folder is a symlink or leaves the lake"]
         listed = a.manifest["files"]
         absent = set(not_published(a.manifest))  # a published lake's left-out payload
         stats, out = [], []

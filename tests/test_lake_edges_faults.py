@@ -190,6 +190,8 @@ def test_verify_refuses_an_artifact_folder_that_is_a_symlink_out_of_the_lake(imp
     folder.symlink_to(tmp_path / "outside")
     r = runner.invoke(app, ["lake", "verify", "--lake", str(lake)])
     assert r.exit_code == 1 and f"datasets/{key}: the artifact folder is a symlink" in r.stdout
+    with pytest.raises(LakeError, match="the artifact folder is a symlink or leaves the lake"):
+        Lake(lake).get("datasets", key)  # nor does a stage read through it
 
 
 # ----- a write the file system refuses: one line, exit 1, nothing half-written ------------
