@@ -60,11 +60,7 @@ class PublishRule:
 
 def is_published(lake: Lake) -> bool:
     """Whether ``lake`` is a published lake (its marker says so)."""
-    try:
-        info = json.loads((lake.root / MARKER).read_text())
-    except (OSError, ValueError):
-        return False
-    return bool(isinstance(info, dict) and info.get("published"))
+    return bool(getattr(lake, "published", False))
 
 
 def open_published(root) -> Lake:
@@ -80,6 +76,7 @@ def open_published(root) -> Lake:
             )
         doc = {"schema_version": SCHEMA_VERSION, "published": True}
         write_bytes(lake.root / MARKER, (json.dumps(doc) + "\n").encode())
+        lake.published = True
     return lake
 
 
@@ -120,7 +117,7 @@ class Copied:
     why: str = ""
 
 
-def _copy(src: Artifact, dst: Lake, keep, note: dict | None) -> Copied:
+def _copy(src: Artifact, dst: Lake, keep, note: dict | None, whole: bool = False) -> Copied:
     """Copy ``src`` into ``dst`` under its own kind and key: the files ``keep`` accepts, each
     re-hashed against the manifest while copied, then the manifest, then one rename (the
     commit protocol of :class:`~lake.store.Lake`)."""
@@ -141,6 +138,8 @@ def _copy(src: Artifact, dst: Lake, keep, note: dict | None) -> Copied:
             out, size = [], 0
             for name, entry in sorted(src.manifest["files"].items()):
                 source = inside(src.path, name)
+                if whole and not source.is_file():
+                    raise LakeError(f"{src.kind}/{src.key}/{name} vanished while it was copied")
                 if not source.is_file() or not keep(name, entry):
                     out.append(name)
                     continue
@@ -197,6 +196,6 @@ def restore(src: Lake, dst: Lake, artifacts: Iterable[Artifact] | None = None) -
                 Copied(a.kind, a.key, "skipped", 0, tuple(missing), "its payload was not published")
             )
             continue
-        copied = _copy(art, dst, lambda name, entry: True, None)
+        copied = _copy(art, dst, lambda name, entry: True, None, whole=True)
         out.append(copied)
     return out

@@ -91,6 +91,11 @@ def manifest_problems(kind: str, key: str, manifest: object) -> builtins.list[st
     files = manifest.get("files")
     if not isinstance(files, dict):
         return [*out, f"{where}: the manifest has no file list"]
+    if "published" in manifest:  # a published copy's note (lake.publish): what it left out
+        published = manifest["published"]
+        left = published.get("left_out") if isinstance(published, dict) else None
+        if not isinstance(left, list) or not all(isinstance(n, str) and n in files for n in left):
+            out.append(f"{where}: the manifest's published note is malformed")
     for name, entry in files.items():
         try:
             check_file_name(name)
@@ -107,9 +112,11 @@ def manifest_problems(kind: str, key: str, manifest: object) -> builtins.list[st
 
 
 def not_published(manifest: dict) -> builtins.list[str]:
-    """The files a published lake left out of this artifact (``lake.publish``; empty: none)."""
-    names = (manifest.get("published") or {}).get("left_out") or []
-    return [n for n in names if isinstance(n, str)]
+    """The files a published lake left out of this artifact (``lake.publish``; empty: none,
+    or a malformed list, which :func:`manifest_problems` reports)."""
+    published = manifest.get("published")
+    names = published.get("left_out") if isinstance(published, dict) else None
+    return [n for n in names if isinstance(n, str)] if isinstance(names, list) else []
 
 
 @dataclass(frozen=True)
@@ -184,6 +191,7 @@ class Lake:
         self.leases: _Leases = LocalLeases(self.root)
         self._unit_leases = LocalLeases(self.root / "_units")  # units stay on this machine
         self._verified: dict[tuple[str, str], tuple] = {}
+        self.published = False  # a published lake (lake.publish): payloads may be left out
         marker = self.root / MARKER
         if self.root.exists() and not self.root.is_dir():
             raise LakeError(f"lake path {str(self.root)!r} is a file, not a lake folder")
@@ -192,6 +200,7 @@ class Lake:
                 info = json.loads(marker.read_text())
             except (OSError, ValueError) as e:
                 raise LakeError(f"lake marker {marker} is unreadable: {e}") from None
+            self.published = isinstance(info, dict) and bool(info.get("published"))
             if info.get("schema_version") != SCHEMA_VERSION:
                 raise LakeError(
                     f"lake {str(self.root)!r} has schema version {info.get('schema_version')}, "
@@ -333,6 +342,9 @@ class Lake:
             return [f"{a.kind}/{a.key}: the artifact folder is a symlink or leaves the lake"]
         listed = a.manifest["files"]
         absent = set(not_published(a.manifest))  # a published lake's left-out payload
+        if absent and not self.published:  # a working lake holds whole artifacts only
+            return [f"{a.kind}/{a.key}: files were left out when it was published "
+                    f"({len(absent)}); a working lake holds complete artifacts only"]  # fmt: skip
         stats, out = [], []
         for name, entry in sorted(listed.items()):
             where = f"{a.kind}/{a.key}/{name}"
@@ -390,6 +402,11 @@ class Lake:
         read) beside them. With ``replace`` an existing artifact of this key is swapped out
         only once the new one is complete (``--force``), so a failed redo keeps the old one.
         """
+        if self.published:
+            raise LakeError(
+                f"{self.root} is a published lake: nothing is made in it (publish into it with "
+                "`pldmm lake publish`, work in a working lake)"
+            )
         final = self.path(kind, key)
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = final.parent / unique_name(TMP, key)

@@ -56,7 +56,9 @@ STAGE_VERSIONS = {
     # 5: as evaluate 5; 6: the test tasks' runs in lockstep, each curve point and the final
     # evaluation one batch over the tasks (stacked actors: as ppo 6)
     "combo": 6,
-    "drift": 1,  # MPC episodes whose true task changes mid-episode (pldmm_offline.drift)
+    # MPC episodes whose true task changes mid-episode (pldmm_offline.drift); 2: recovery
+    # steps count to the start of the recovered span (were its end)
+    "drift": 2,
     # the offline meta-RL baselines (pldmm_offline/omrl)
     "focal": 2,  # FOCAL (Li et al., 2020); 2: the KL's gradient reaches log pi_b(a_pi)
     "macaw": 1,  # MACAW (Mitchell et al., 2021)

@@ -272,7 +272,8 @@ def decide(rows: list[dict], found: Sequence[rp.Run] = ()) -> list[ClaimResult]:
             ClaimResult("C8", name, "Each test task's own latents predict it best",
                         latent[("C8", where)]),
         ]  # fmt: skip
-    return [c for c in out if c.comparisons]
+    return [c for c in out if c.verdict != "not run"]  # a claim with no paired seed at all
+    # is not listed (its comparisons that ran nowhere stay listed beside those that ran)
 
 
 def _latent_effects(found: Sequence[rp.Run]) -> dict[tuple, tuple[Comparison, ...]]:

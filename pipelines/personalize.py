@@ -265,6 +265,11 @@ def tracked(p: PersonalizedArtifact, online: WindowLatents) -> TrackedModel:
             f"online task inference needs a meta-model with a context encoder; {p.key} is a "
             f"{p.info.get('method', 'other')} model"
         )
+    if p.model.learns_reward:  # a context would need the rewards, which no transition brings
+        raise PipelineError(
+            f"online task inference reads transitions without rewards; {p.key}'s latent explains "
+            "the reward (a reward-varying family), so it cannot follow online"
+        )
     length = p.model.model.cfg.context_length
     if online.window < length:
         raise PipelineError(f"online window {online.window} is shorter than the encoder's "

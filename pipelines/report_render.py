@@ -318,6 +318,11 @@ COMPARISON_COLUMNS = (
 )
 
 
+def _md(text: str) -> str:
+    """Text from a lake inside a Markdown table cell: its pipes and line breaks escaped."""
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
 def _claims_markdown(claims: list[cl.ClaimResult], level: int) -> list[str]:
     h = "#" * level
     lines = [f"{h} Claims", ""]
@@ -338,14 +343,17 @@ def _claims_markdown(claims: list[cl.ClaimResult], level: int) -> list[str]:
         for x in c.comparisons:
             counts[x.verdict] += 1
         tally = ", ".join(f"{n} {v}" for v, n in sorted(counts.items()))
-        lines.append(f"| {c.code} | {c.setting} | {c.text} | **{c.verdict}** | {tally} |")
+        cells = [c.code, c.setting, c.text, f"**{c.verdict}**", tally]
+        lines.append("| " + " | ".join(_md(x) for x in cells) + " |")
     for c in claims:
-        lines += ["", f"{h}# {c.code}, {c.setting}: {c.verdict}", "", c.text, ""]
+        lines += ["", f"{h}# {_md(c.code)}, {_md(c.setting)}: {c.verdict}", "", _md(c.text), ""]
         lines += [
             "| " + " | ".join(COMPARISON_COLUMNS) + " |",
             "|---" * len(COMPARISON_COLUMNS) + "|",
         ]
-        lines += ["| " + " | ".join(_comparison_cells(x)) + " |" for x in c.comparisons]
+        lines += [
+            "| " + " | ".join(_md(v) for v in _comparison_cells(x)) + " |" for x in c.comparisons
+        ]
     return [*lines, ""]
 
 

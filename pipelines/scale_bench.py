@@ -151,7 +151,12 @@ def train_scale(sizes: Sequence[int], steps: int = 30) -> list[dict]:
         queue = ctx.Queue()
         p = ctx.Process(target=_train_in_process, args=(n, steps, queue))
         p.start()
-        rows.append(queue.get())
+        try:
+            rows.append(queue.get(timeout=3600))
+        except Exception as e:  # queue.Empty: the child died (memory?) or hangs
+            p.kill()
+            raise RuntimeError(f"bench scale: training at {n} transitions gave no result "
+                               f"(exit code {p.exitcode})") from e  # fmt: skip
         p.join()
     return _with_ratios(rows, "transitions", ("data_mib", "steps_per_s", "growth_mib"))
 

@@ -521,6 +521,17 @@ def spec_from_dict(
                 f"[drift].to names {unknown[0]!r}, not a parameter of {family.name!r} "
                 f"(its parameters: {', '.join(family.params)})"
             )
+        length = configs["model"].context_length
+        if drift.window and drift.window < length:
+            raise PipelineError(
+                f"[drift].window {drift.window} is shorter than the encoder's context length "
+                f"L = {length} ([model] context_length)"
+            )
+        if family.varies == "reward":
+            raise PipelineError(
+                "[drift]: online task inference reads transitions without rewards, and "
+                f"{family.name!r} varies its reward"
+            )
     if configs["collect"].quality not in QUALITIES:
         raise PipelineError(
             f"[collect].quality {configs['collect'].quality!r} is not one of {sorted(QUALITIES)}"

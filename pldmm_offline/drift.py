@@ -30,10 +30,12 @@ Choices the issue leaves open, made here: the K online members read K contexts o
 consecutive transitions spread evenly over the window, the newest ending at the latest
 transition (``window = L``: all K read the same context); a member's latent is
 ``prior · z_fixed + (1 − prior) · z_online``; before the window holds L transitions the fixed
-latents are used. *Recovered* means: the mean one-step error over the last ``RECOVERY_SPAN``
-transitions falls to within ``RECOVERY_FACTOR`` × the episode's own mean error before the
-change (its error when its latents matched the task); the recovery steps count from the end of
-the change (the switch, or the ramp's last step).
+latents are used. *Recovered* means: the mean one-step error over ``RECOVERY_SPAN``
+consecutive transitions falls to within ``RECOVERY_FACTOR`` × the episode's own mean error
+before the change (its error when its latents matched the task); the recovery steps are the
+transitions from the end of the change (the switch, or the ramp's last step) to the first such
+span's start (0: recovered at once; fewer than ``RECOVERY_SPAN`` transitions after the change
+are judged as one span).
 """
 
 from __future__ import annotations
@@ -532,10 +534,10 @@ def drift_metrics(errors: Sequence[float], schedule: DriftSchedule) -> dict[str,
     }
     if before.size and after.size:
         bar = RECOVERY_FACTOR * float(before.mean())
-        for j in range(after.size):
-            span = after[max(0, j - RECOVERY_SPAN + 1) : j + 1]
-            if j + 1 >= min(RECOVERY_SPAN, after.size) and float(span.mean()) <= bar:
-                out["recovery_steps"] = j
+        span = min(RECOVERY_SPAN, after.size)
+        for start in range(after.size - span + 1):  # the first span of ``span`` transitions
+            if float(after[start : start + span].mean()) <= bar:  # whose mean is within bar
+                out["recovery_steps"] = start
                 break
     return out
 
@@ -545,8 +547,10 @@ class OnlineController:
     """MPC with online task inference for a controller running outside the framework: each
     call of :meth:`act` with the batch's new observations (E, S) first tells the model the
     transition that the previous call's actions caused, so the latents follow the system as it
-    runs; :meth:`reset` starts new episodes (call it after an env reset). The batch size is the
-    first call's. ``planner_of(model)`` builds the planner (a fresh one per episode set)."""
+    runs; :meth:`reset` starts new episodes (call it after an env reset). The batch is the first
+    call's E episodes, in step (each call holds one observation of every one, in the same
+    order; another size is refused: reset() first). ``planner_of(model)`` builds the planner (a
+    fresh one per episode set)."""
 
     def __init__(self, model: TrackedModel, planner_of: Callable[[TrackedModel], Any]) -> None:
         self.model, self.planner_of = model, planner_of
@@ -563,6 +567,11 @@ class OnlineController:
         if self.planner is None:
             self.model.begin(obs.shape[0])
             self.planner = self.planner_of(self.model)
+        elif obs.shape[0] != len(self.model.active):
+            raise DriftError(
+                f"the controller runs {len(self.model.active)} episodes in step; got "
+                f"{obs.shape[0]} observations (reset() to start a batch of another size)"
+            )
         elif self.last is not None:
             before, taken = self.last
             index = np.arange(obs.shape[0])

@@ -85,6 +85,18 @@ def test_a_family_that_cannot_drift_is_refused_with_one_line(tmp_path):
     with pytest.raises(PipelineError, match="not a parameter"):
         spec_from_dict({"pipeline": {"family": "cartpole_force"},
                         "drift": {"to": {"mass": 2.0}}})  # fmt: skip
+    with pytest.raises(PipelineError, match="shorter than the encoder's context length L = 5"):
+        spec_from_dict({"pipeline": {"family": "cartpole_force"},
+                        "drift": {"to": {"force": 2.0}, "window": 3}})  # fmt: skip
+
+
+def test_a_reward_varying_family_is_refused_even_with_a_drifter(monkeypatch):
+    import pldmm_offline.drift as drift
+
+    monkeypatch.setitem(drift._DRIFTERS, "point_robot", lambda env, params: None)
+    with pytest.raises(PipelineError, match="varies its reward"):
+        spec_from_dict({"pipeline": {"family": "point_robot"},
+                        "drift": {"to": {"goal_x": 0.5}}})  # fmt: skip
 
 
 def test_drift_metrics_before_after_and_recovery():
@@ -92,9 +104,11 @@ def test_drift_metrics_before_after_and_recovery():
     errors = [1.0] * 4 + [10.0] * 3 + [1.5] * 8
     m = drift_metrics(errors, schedule)
     assert m["error_before"] == 1.0 and m["error_after"] == pytest.approx(sum(errors[4:]) / 11)
-    # the mean of the last 5 errors reaches 2 x 1.0 once four of them are 1.5: step 3 + 4 = 7
-    assert m["recovery_steps"] == 7
+    # the first span of 5 whose mean is within 2 x 1.0 starts at transition 3 after the switch
+    assert m["recovery_steps"] == 3
     assert drift_metrics([1.0] * 4 + [10.0] * 8, schedule)["recovery_steps"] is None
+    assert drift_metrics([1.0] * 12, schedule)["recovery_steps"] == 0  # never left: at once
+    assert drift_metrics([1.0] * 4 + [2.0, 1.0], schedule)["recovery_steps"] == 0  # one span
 
 
 def test_online_latents_are_the_encoders_on_the_windows_own_transitions(tiny_doc, tmp_path):
@@ -124,6 +138,23 @@ def test_online_latents_are_the_encoders_on_the_windows_own_transitions(tiny_doc
         fixed.observe([0], obs[t : t + 1], action[t : t + 1], nxt[t : t + 1], [False])
     assert torch.equal(fixed.latents[0], base.z)
     assert model.errors.per_episode[0] == pytest.approx(fixed.errors.per_episode[0])
+    # a controller outside the framework: one batch of episodes in step, another size refused
+    from pipelines.stages import planner_for
+    from pldmm_offline.drift import DriftError, OnlineController
+    from pldmm_offline.evaluation import EvaluateConfig
+
+    fam, small = get_family("cartpole_force"), EvaluateConfig(candidates=4, horizon=2)
+    tracked = TrackedModel(base, WindowLatents(window=length))
+    controller = OnlineController(tracked, lambda m: planner_for(small, fam, m, fam.reward_fn, 0))
+    for t in range(length + 1):
+        controller(torch.as_tensor(obs[t % length : t % length + 1]))
+    assert not torch.equal(controller.latents[0], base.z)  # it re-inferred from what it saw
+    with pytest.raises(DriftError, match="runs 1 episodes in step; got 2"):
+        controller(torch.as_tensor(obs[:2]))
+    controller.reset()
+    controller(torch.as_tensor(obs[:2]))  # a new batch after reset()
+    assert controller.latents.shape[0] == 2
+
 
 
 def test_the_drift_stage_runs_every_method_on_the_same_episodes_deterministically(

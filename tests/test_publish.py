@@ -189,3 +189,29 @@ def test_publish_warns_when_the_budget_is_exceeded(source, tmp_path, monkeypatch
                "--to", str(tmp_path / "results"))  # fmt: skip
     assert res.exit_code == 0
     assert "over its budget" in res.output
+
+
+def test_a_working_lake_refuses_a_copied_partial_artifact_and_nothing_is_made_in_results(
+    source, tmp_path
+):
+    from lake.errors import LakeError
+
+    src, dst = Lake(source), open_published(tmp_path / "results")
+    publish(src, dst, src.list("evals"), PublishRule(max_file_bytes=4096))
+    partial = next(a for a in dst.list() if not_published(a.manifest))
+    work = Lake(tmp_path / "by-hand")  # copied by hand, not restored: its payload is missing
+    shutil.copytree(partial.path, work.path(partial.kind, partial.key))
+    with pytest.raises(LakeError, match="a working lake holds complete artifacts only"):
+        work.get(partial.kind, partial.key)
+    res = _cli("lake", "verify", "--lake", str(work.root))
+    assert res.exit_code == 1 and "left out when it was published" in res.output
+    with pytest.raises(LakeError, match="is a published lake: nothing is made in it"):
+        with dst.commit("evals", "ab" * 12, {"stage": "x"}):
+            pass
+    assert not dst.exists("evals", "ab" * 12)
+    # a malformed published note is a manifest problem, not a crash
+    manifest = json.loads((partial.path / MANIFEST).read_text())
+    manifest["published"] = True
+    (partial.path / MANIFEST).write_text(json.dumps(manifest))
+    res = _cli("lake", "verify", "--lake", str(dst.root))
+    assert res.exit_code == 1 and "published note is malformed" in res.output
