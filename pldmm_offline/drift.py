@@ -197,6 +197,8 @@ def _mujoco_scales(env: gym.Env, params: Params, fields: Mapping[str, Sequence[s
 register_drifter("cartpole_force", _cartpole)
 register_drifter("cartpole_length", _cartpole)
 register_drifter("mountaincar_gravity", _mountaincar)
+
+
 def _scaler(param: str, field_name: str) -> Drifter:
     """The drifter of a MuJoCo family whose ``param`` multiplies ``field_name``."""
 
@@ -349,8 +351,17 @@ class ScheduleLatents:
 
 
 # ----- the tracked model ----------------------------------------------------------------------
-def _one_step_errors(pred: torch.Tensor, next_obs: torch.Tensor) -> np.ndarray:
-    return ((pred - next_obs) ** 2).mean(dim=-1).cpu().numpy().astype(np.float64)
+def _one_step_errors(
+    model: Any, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor
+) -> np.ndarray:
+    """Squared error of ``model``'s member-mean prediction on each real transition (n,),
+    averaged over the state."""
+    k = model.num_members
+    pred = model.members_step(
+        obs[:, None].expand(-1, k, -1), action[:, None].expand(-1, k, *action.shape[1:])
+    ).mean(dim=1)
+    out: np.ndarray = ((pred - next_obs) ** 2).mean(dim=-1).cpu().numpy().astype(np.float64)
+    return out
 
 
 @dataclass
@@ -444,12 +455,8 @@ class TrackedModel:
         a = torch.as_tensor(np.asarray(action), device=device)
         n = torch.as_tensor(np.asarray(next_obs), dtype=torch.float32, device=device)
         # the error of the latents the step was planned with (rows: the running episodes)
-        k = self.num_members
         view = PersonalizedModel(self.base.model, self.latents[idx], self.initial_states)
-        pred = view.members_step(
-            o[:, None].expand(-1, k, -1), a[:, None].expand(-1, k, *a.shape[1:])
-        )
-        self.errors.add(np.asarray(index), _one_step_errors(pred.mean(dim=1), n))
+        self.errors.add(np.asarray(index), _one_step_errors(view, o, a, n))
         if not self.buffers:
             e = len(self.active)
             self.buffers = {
@@ -507,10 +514,7 @@ class Recorder:
         o = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
         a = torch.as_tensor(np.asarray(action))
         n = torch.as_tensor(np.asarray(next_obs), dtype=torch.float32)
-        k = self.inner.num_members
-        pred = self.inner.members_step(o[:, None].expand(-1, k, -1),
-                                       a[:, None].expand(-1, k, *a.shape[1:]))  # fmt: skip
-        self.errors.add(np.asarray(index), _one_step_errors(pred.mean(dim=1), n))
+        self.errors.add(np.asarray(index), _one_step_errors(self.inner, o, a, n))
         if hasattr(self.inner, "observe"):
             self.inner.observe(index, obs, action, next_obs, done)
 
