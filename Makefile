@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test lint report browser clean
+.PHONY: venv demo test lint docs typecheck-tree report browser clean
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -23,8 +23,13 @@ demo: $(STAMP)
 	$(BIN)/pldmm run pipelines/quickstart.toml
 
 # the quality gates first (seconds), then the suite
-test: lint browser
+test: lint docs browser
 	$(BIN)/python -m pytest -q
+
+# The docs site (MkDocs, strict: a broken link or reference fails), with the API reference
+# generated from the docstrings, into build/site.
+docs: $(STAMP) typecheck-tree
+	$(BIN)/mkdocs build --quiet
 
 # The report's browser test opens the page in a real headless Chromium (Debian's package).
 browser:
@@ -37,9 +42,19 @@ report: $(STAMP)
 	$(BIN)/pldmm report pipelines/quickstart.toml --lake lake-data --out report
 
 # ruff, and mypy as configured in pyproject.toml (the method package strict, the rest lenient)
-lint: $(STAMP)
+lint: $(STAMP) typecheck-tree
 	$(BIN)/ruff check .
 	$(BIN)/mypy
+
+# The installed layout as links, for mypy (pyproject.toml's [tool.setuptools.package-dir]
+# maps lake/ and cli/ to pldmm.lake and pldmm.cli; mypy does not follow that map).
+TYPECHECK := build/typecheck
+typecheck-tree:
+	rm -rf $(TYPECHECK) && mkdir -p $(TYPECHECK)/pldmm
+	ln -s $(CURDIR)/pldmm/* $(TYPECHECK)/pldmm/
+	ln -s $(CURDIR)/lake $(TYPECHECK)/pldmm/lake
+	ln -s $(CURDIR)/cli $(TYPECHECK)/pldmm/cli
+	ln -s $(CURDIR)/pldmm_offline $(TYPECHECK)/pldmm_offline
 
 clean:
 	rm -rf $(VENV) lake-data report

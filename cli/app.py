@@ -13,15 +13,15 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from pldmm.lake.remote import open_lake
 from rich.table import Table
 
-from lake.remote import open_lake
-from pipelines.progress import Reporter
-from pipelines.runner import run_pipeline
-from pipelines.spec import load_spec
-from pipelines.stages import check_stage, make_context, run_stage
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.engine.spec import load_spec
+from pldmm.stages import check_stage, make_context, run_stage
 from pldmm_offline.families import PluginError, list_families, load_plugin_families
-from pldmm_offline.inference import get_method
+from pldmm_offline.methods.registry import get_method
 
 from . import (  # noqa: F401  (register the subcommand groups)
     bench_cmds,

@@ -8,11 +8,10 @@ from typing import Annotated, Any
 
 import torch
 import typer
+from pldmm.lake.remote import open_lake
 
-from lake.bench import storage_benchmark
-from lake.remote import open_lake
-from pipelines.errors import PipelineError
-from pldmm_offline.bench import (
+from pldmm.bench.lake import storage_benchmark
+from pldmm.bench.method import (
     behavior_benchmark,
     box_shapes,
     collection_benchmark,
@@ -24,6 +23,7 @@ from pldmm_offline.bench import (
     ppo_benchmark,
     train_benchmark,
 )
+from pldmm.engine.errors import PipelineError
 from pldmm_offline.device import DeviceError, runtime_device
 from pldmm_offline.families import get_family
 from pldmm_offline.model import MetaModelConfig
@@ -303,7 +303,7 @@ def bench_omrl(
 ) -> None:
     """An offline meta-RL baseline's meta-training steps per CPU second and per wall second at
     its defaults, on random data of SETTING's shapes (one batch per training task)."""
-    from pldmm_offline.omrl import methods
+    from pldmm_offline.omrl.registry import methods
 
     if method not in methods():
         raise PipelineError(f"--method {method!r}: use one of {', '.join(methods())}")
@@ -369,10 +369,10 @@ def bench_plan(
 
     import torch
 
-    from pipelines.context import dataset_tasks, load_personalized
-    from pipelines.progress import Reporter
-    from pipelines.spec import load_spec, spec_from_dict
-    from pipelines.stages import make_context, planner_for
+    from pldmm.engine.context import dataset_tasks, load_personalized
+    from pldmm.engine.progress import Reporter
+    from pldmm.engine.spec import load_spec, spec_from_dict
+    from pldmm.stages import make_context, planner_for
     from pldmm_offline.adaptation import PersonalizedModel
     from pldmm_offline.evaluation import episode_returns
     from pldmm_offline.model import MetaModel
@@ -461,7 +461,7 @@ def bench_scale(
 ) -> None:
     """How ls/verify/gc/a cached run, training and sweep planning grow with the work: each
     figure beside its ratio to the smallest size (pipelines/scale_bench.py)."""
-    from pipelines.scale_bench import lake_scale, sweep_scale, train_scale
+    from pldmm.bench.scale import lake_scale, sweep_scale, train_scale
 
     result: dict[str, Any] = {}
     if artifacts:

@@ -9,13 +9,14 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from pldmm.lake.errors import LakeError
+from pldmm.lake.remote import open_lake
+from pldmm.lake.store import GRACE_S, Lake, not_published
 from rich.table import Table
 
-from lake.errors import LakeError
-from lake.remote import open_lake
-from lake.store import GRACE_S, Lake, not_published
-from pipelines.errors import PipelineError
-from pipelines.sharing import (
+from pldmm.engine.errors import PipelineError
+from pldmm.report.table6 import beside_table6
+from pldmm.sharing import (
     export_artifact,
     export_minari,
     export_parquet,
@@ -23,7 +24,6 @@ from pipelines.sharing import (
     import_minari,
     import_parquet,
 )
-from pipelines.table6 import beside_table6
 
 from .common import DEFAULT_LAKE, LakeOpt, guarded, lake_app, out
 

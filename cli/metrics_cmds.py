@@ -7,14 +7,14 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from pldmm.lake.remote import open_lake
+from pldmm.lake.store import Artifact, Lake
 from rich.table import Table
 
-from lake.remote import open_lake
-from lake.store import Artifact, Lake
-from pipelines.cache import plan
-from pipelines.errors import PipelineError
-from pipelines.metrics import artifact_readings, fit_to_paper, paper_rows, setting_of
-from pipelines.spec import load_spec
+from pldmm.engine.cache import plan
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.spec import load_spec
+from pldmm.report.metrics import artifact_readings, fit_to_paper, paper_rows, setting_of
 from pldmm_offline.metrics import DEFAULT_READING, READINGS, REPORTED
 
 from .common import DEFAULT_LAKE, LakeOpt, SetOpt, app, guarded, out, print_json

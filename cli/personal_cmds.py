@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from pldmm.lake.remote import open_lake
 
-from lake.remote import open_lake
-from pipelines.personalize import (
+from pldmm.engine.spec import section_config
+from pldmm.stages.personalize import (
     load_personalized_artifact,
     load_reward,
     online_source,
@@ -18,7 +19,6 @@ from pipelines.personalize import (
     plan,
     ppo_on,
 )
-from pipelines.spec import section_config
 from pldmm_offline.families.tasks import TaskSetError, check_task
 
 from .common import DEFAULT_LAKE, LakeOpt, PipelineError, SetOpt, app, guarded, print_json

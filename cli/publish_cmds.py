@@ -8,12 +8,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from pldmm.lake.publish import BUDGET_BYTES, Copied, PublishRule, is_published, open_published
+from pldmm.lake.remote import open_lake
+from pldmm.lake.store import Lake
 
-from lake.publish import BUDGET_BYTES, Copied, PublishRule, is_published, open_published
-from lake.remote import open_lake
-from lake.store import Lake
-from pipelines.errors import PipelineError
-from pipelines.evidence import publish_targets, restore_targets
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.evidence import publish_targets, restore_targets
 
 from .common import DEFAULT_LAKE, LakeOpt, guarded, lake_app
 

@@ -6,14 +6,14 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from pldmm.lake.remote import open_lake
+from pldmm.lake.union import read_lakes
 
-from lake.remote import open_lake
-from lake.union import read_lakes
-from pipelines.cache import plan
-from pipelines.errors import PipelineError
-from pipelines.report_render import build
-from pipelines.spec import load_spec
-from pipelines.sweep import load_sweep
+from pldmm.engine.cache import plan
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.spec import load_spec
+from pldmm.engine.sweep import load_sweep
+from pldmm.report.render import build
 
 from .common import DEFAULT_LAKE, app, guarded
 

@@ -7,13 +7,13 @@ from pathlib import Path
 from typing import Annotated, cast
 
 import typer
+from pldmm.lake.remote import open_lake
 from rich.table import Table
 
-from lake.remote import open_lake
-from pipelines.errors import PipelineError
-from pipelines.estimate import RateBook, cost_by_method, evaluate_parts
-from pipelines.progress import Reporter
-from pipelines.sweep import (
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.estimate import RateBook, cost_by_method, evaluate_parts
+from pldmm.engine.progress import Reporter
+from pldmm.engine.sweep import (
     Sweep,
     SweepState,
     Unit,

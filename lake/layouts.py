@@ -21,7 +21,7 @@ Three layouts, as their public code reads them (we read the files, we run none o
   ``metadata/<param>`` datasets (or file attributes) when the file has them.
 
 Every reader returns ``[(task name, columns, parameters found or None)]``; the columns have
-passed :func:`lake.transitions.check_columns` (through :func:`complete_columns`).
+passed :func:`pldmm.lake.transitions.check_columns` (through :func:`complete_columns`).
 """
 
 from __future__ import annotations
@@ -227,7 +227,7 @@ def read_d4rl(root: Path, names: Sequence[str], params: Sequence[str]) -> list[T
         plain(path, root)
         try:
             with h5py.File(path, "r") as f:
-                check_hdf5(f, name)  # nothing mapped onto other files (lake.transitions)
+                check_hdf5(f, name)  # nothing mapped onto other files (pldmm.lake.transitions)
                 missing = [k for k in (*D4RL_KEYS, "terminals", "timeouts") if k not in f]
                 if missing:
                     raise LakeError(f"{name}: missing D4RL keys {missing}")

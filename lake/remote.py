@@ -8,7 +8,7 @@ Layout: ``<kind>/<key>/_manifest.json`` and the files under ``<kind>/<key>/<vers
 ``version`` (``v-<time>-<nonce>``) is named by the manifest. Lakes written before versions
 existed keep their files directly under ``<kind>/<key>/`` (a manifest without ``version``).
 
-Commit: the writer holds the key's lease object (:mod:`lake.lease`); the stage writes into a
+Commit: the writer holds the key's lease object (:mod:`pldmm.lake.lease`); the stage writes into a
 local temporary folder as on a local lake; every file is uploaded under a fresh version prefix
 and the manifest is uploaded **last**. Object stores have no atomic rename, so the manifest is
 the commit marker, and a single PUT replaces it atomically: readers follow the manifest to one

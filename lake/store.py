@@ -6,10 +6,10 @@ Layout under the root::
     <kind>/<key>/                   one committed artifact: its files and _manifest.json
     <kind>/.tmp-<key>-<t>-<nonce>/  an artifact being written (never read)
     <kind>/.trash-<key>-<t>-<n>/    an artifact being replaced by ``--force``
-    _work/<kind>/<key>/             resumable scratch state of an unfinished stage (lake.work)
+    _work/<kind>/<key>/             resumable scratch state of an unfinished stage (pldmm.lake.work)
     _units/<kind>/<identity>/       finished units of work that outlive a commit, named by what
-                                    decides them (evaluate's per-method units; lake.work)
-    _leases/<kind>/<key>.lock       the per-key writer lease (lake.lease)
+                                    decides them (evaluate's per-method units; pldmm.lake.work)
+    _leases/<kind>/<key>.lock       the per-key writer lease (pldmm.lake.lease)
 
 Commit protocol (docs/lake.md): the writer holds the key's lease; files are written into a
 temporary sibling with a unique name; the manifest (inputs, file list with sizes and sha256,
@@ -91,7 +91,7 @@ def manifest_problems(kind: str, key: str, manifest: object) -> builtins.list[st
     files = manifest.get("files")
     if not isinstance(files, dict):
         return [*out, f"{where}: the manifest has no file list"]
-    if "published" in manifest:  # a published copy's note (lake.publish): what it left out
+    if "published" in manifest:  # a published copy's note (pldmm.lake.publish): what it left out
         published = manifest["published"]
         left = published.get("left_out") if isinstance(published, dict) else None
         if not isinstance(left, list) or not all(isinstance(n, str) and n in files for n in left):
@@ -112,7 +112,7 @@ def manifest_problems(kind: str, key: str, manifest: object) -> builtins.list[st
 
 
 def not_published(manifest: dict) -> builtins.list[str]:
-    """The files a published lake left out of this artifact (``lake.publish``; empty: none,
+    """The files a published lake left out of this artifact (``pldmm.lake.publish``; empty: none,
     or a malformed list, which :func:`manifest_problems` reports)."""
     published = manifest.get("published")
     names = published.get("left_out") if isinstance(published, dict) else None
@@ -150,7 +150,7 @@ class ArtifactWriter:
         self.metrics: dict = {}
         self.row_counts: dict[str, int] = {}
         self.timing: dict = {}  # how long the work took (seconds, cpu_seconds, threads)
-        self.provenance: dict = {}  # where it came from (pipelines.provenance); not identity
+        self.provenance: dict = {}  # where it came from (pldmm.engine.provenance); not identity
         self._nonce = uuid.uuid4().hex
         (path / self.SENTINEL).write_text(self._nonce)
 
@@ -191,7 +191,7 @@ class Lake:
         self.leases: _Leases = LocalLeases(self.root)
         self._unit_leases = LocalLeases(self.root / "_units")  # units stay on this machine
         self._verified: dict[tuple[str, str], tuple] = {}
-        self.published = False  # a published lake (lake.publish): payloads may be left out
+        self.published = False  # a published lake (pldmm.lake.publish): payloads may be left out
         marker = self.root / MARKER
         if self.root.exists() and not self.root.is_dir():
             raise LakeError(f"lake path {str(self.root)!r} is a file, not a lake folder")

@@ -3,7 +3,7 @@
 A user's own recordings (a real system's logs, another simulator) arrive as one of:
 
 * a Parquet file, or a folder of Parquet files, in the lake's transitions schema
-  (:mod:`lake.transitions`);
+  (:mod:`pldmm.lake.transitions`);
 * a Minari dataset id (under a Minari root);
 * an ``.npz`` archive with ``obs``, ``action``, ``next_obs`` and ``reward`` arrays, and
   optionally ``episode``, ``step``, ``terminated`` and ``truncated`` (D4RL's ``terminals`` and
@@ -12,8 +12,8 @@ A user's own recordings (a real system's logs, another simulator) arrive as one 
 Columns the source leaves out are completed by :func:`complete_columns`: episodes break where
 a step does not chain into the next (``obs[t+1] != next_obs[t]``) or where the source marks an
 end; a missing ``truncated`` marks each episode's last step that did not terminate. Everything
-then goes through :func:`lake.transitions.check_columns`, the lake's one schema check. Archives
-are opened without pickle support: they are untrusted input.
+then goes through :func:`pldmm.lake.transitions.check_columns`, the lake's one schema
+check. Archives are opened without pickle support: they are untrusted input.
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def read_npz(path: Path) -> dict[str, np.ndarray]:
 def read_parquet(path: Path) -> dict[str, np.ndarray]:
     """A Parquet file, or every ``*.parquet`` under a folder (in path order; episode ids are
     offset per file so that files never share one). Symlinks and special files are refused,
-    rows are capped per file and in all (:mod:`lake.limits`) before each file is read."""
+    rows are capped per file and in all (:mod:`pldmm.lake.limits`) before each file is read."""
     if path.is_dir():
         files = sorted(plain(f, path) for f in path.rglob("*.parquet"))
     else:

@@ -173,7 +173,7 @@ def check_hdf5(f: h5py.File, where: str) -> None:
     import would then copy into the lake. The walk is a loop over a stack, never recursive:
     a group reached a second time (a hard-link cycle, or a group linked under two names) is
     refused, and so is a file of more than ``HDF5_OBJECTS`` groups and datasets, or with a
-    dataset longer than ``ROWS_PER_TASK`` (:mod:`lake.limits`)."""
+    dataset longer than ``ROWS_PER_TASK`` (:mod:`pldmm.lake.limits`)."""
     cap = limit("HDF5_OBJECTS")
 
     def ident(group: h5py.Group) -> tuple[int, int]:

@@ -1,7 +1,7 @@
 """Resumable state of an unfinished stage: per-task units of work and checkpoints.
 
 Both live under ``_work/<kind>/<key>/`` of the key being built, which only the holder of the
-key's lease writes (:mod:`lake.lease`); the folder goes when the artifact is committed.
+key's lease writes (:mod:`pldmm.lake.lease`); the folder goes when the artifact is committed.
 
 * A **unit** (one task's data, say) is written once: into a unique temporary folder, sealed by
   ``_unit.json`` (every file's size and sha256), fsynced and renamed into place. A unit that is

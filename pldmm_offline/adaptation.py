@@ -1,7 +1,7 @@
 """Adaptation phase (paper §4.2, Algorithm 2): K personalized models from K test trajectories.
 
 One context of L steps from each of the K test trajectories gives K latents Z_test, held fixed
-(each method's ``adapt`` is in :mod:`pldmm_offline.inference`; :func:`context_rows` draws the
+(each method's ``adapt`` is in :mod:`pldmm_offline.methods`; :func:`context_rows` draws the
 contexts). Everything downstream runs the :class:`Personalized` API.
 :class:`PersonalizedModel` steps all K members in one batched call; :class:`PersonalizedEnv`
 wraps it as a gymnasium env that resets to first states of the test trajectories (§4.3).
@@ -67,7 +67,7 @@ class AdaptConfig(RangedConfig):
 class Personalized(Protocol):
     """What the planners, the prediction-error protocol, PPO and COMBO run: K members that
     step batched states. PLDMM's :class:`PersonalizedModel` is one; a baseline brings its own
-    (:mod:`pldmm_offline.inference`)."""
+    (:mod:`pldmm_offline.methods`)."""
 
     initial_states: torch.Tensor  # (K', S) first states of the test trajectories
 

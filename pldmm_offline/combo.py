@@ -43,10 +43,9 @@ in the true test env, before any update on the test task (Figs. 3–4 start ther
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -54,12 +53,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from .adaptation import Personalized
-from .baselines.ensemble import EnsembleMLP, member_rows, stack_mlps
 from .device import generator_on
+from .ensemble import member_rows, stack_mlps
 from .evaluation import Policy
 from .families.base import RewardFn, TerminationFn
-from .model import mlp
 from .numerics import check_losses, check_parameters
+from .offpolicy import Actor, Batch, Buffer, TwinQ, conservative_lse
 from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
 
 
@@ -118,159 +117,6 @@ class COMBOConfig(RangedConfig):
     }
 
 
-class Batch(NamedTuple):
-    obs: torch.Tensor  # (B, S)
-    action: torch.Tensor  # (B, A), in [-1, 1] (the actor's scale)
-    reward: torch.Tensor  # (B,)
-    next_obs: torch.Tensor  # (B, S)
-    done: torch.Tensor  # (B,) float: 1 where the transition terminated
-
-
-class Buffer:
-    """A FIFO column buffer sampled by vectorized indexing."""
-
-    def __init__(
-        self, capacity: int, obs_dim: int, action_dim: int, device: torch.device | str = "cpu"
-    ) -> None:
-        self.capacity, self.size, self.pos = capacity, 0, 0
-        self.obs = torch.zeros(capacity, obs_dim, device=device)
-        self.action = torch.zeros(capacity, action_dim, device=device)
-        self.reward = torch.zeros(capacity, device=device)
-        self.next_obs = torch.zeros(capacity, obs_dim, device=device)
-        self.done = torch.zeros(capacity, device=device)
-
-    def add(self, b: Batch) -> None:
-        n = b.obs.shape[0]
-        if n == 0:
-            return
-        idx = (self.pos + torch.arange(n, device=self.obs.device)) % self.capacity
-        for name in Batch._fields:
-            getattr(self, name)[idx] = getattr(b, name)
-        self.pos = int((self.pos + n) % self.capacity)
-        self.size = min(self.size + n, self.capacity)
-
-    def sample(self, n: int, generator: torch.Generator) -> Batch:
-        idx = torch.randint(self.size, (n,), generator=generator, device=generator.device)
-        return Batch(*(getattr(self, name)[idx] for name in Batch._fields))
-
-    def state_dict(self) -> dict[str, Any]:
-        """The filled rows and the write position (a checkpoint holds no empty capacity)."""
-        rows = {name: getattr(self, name)[: self.size].clone() for name in Batch._fields}
-        return {**rows, "pos": self.pos}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        size = state["obs"].shape[0]
-        if size > self.capacity:
-            raise ValueError(f"a buffer of {size} rows does not fit a capacity of {self.capacity}")
-        for name in Batch._fields:
-            getattr(self, name)[:size] = state[name]
-        self.size, self.pos = size, int(state["pos"])
-
-
-def tanh_gaussian_log_prob(
-    u: torch.Tensor, action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
-) -> torch.Tensor:
-    """log-density (…,) of ``action = tanh(u)`` under the tanh-squashed N(mean, exp(log_std)²)."""
-    logp = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
-    return (logp - torch.log(1 - action.pow(2) + 1e-6)).sum(-1)
-
-
-class Actor(nn.Module):
-    """Tanh-Gaussian policy on [-1, 1]^A; with ``members``, that many independent policies
-    batched as one program (:class:`~pldmm_offline.baselines.ensemble.EnsembleMLP`: obs
-    (members, B, S)), as MerPO's per-task policies."""
-
-    def __init__(
-        self, obs_dim: int, action_dim: int, cfg: COMBOConfig, members: int | None = None
-    ) -> None:
-        super().__init__()
-        self.action_dim = action_dim
-        out = 2 * action_dim
-        self.net: nn.Module = (
-            mlp(obs_dim, cfg.hidden, cfg.layers, out)
-            if members is None
-            else EnsembleMLP(members, obs_dim, [cfg.hidden] * cfg.layers, out)
-        )
-
-    def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The pre-squash Gaussian's mean and clamped log std, (…, A) each."""
-        mean, log_std = self.net(obs).chunk(2, dim=-1)
-        return mean, log_std.clamp(-5.0, 2.0)
-
-    def forward(
-        self,
-        obs: torch.Tensor,
-        deterministic: bool = False,
-        generator: torch.Generator | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs (B, S) -> actions (B, A) in [-1, 1] and their log-probabilities (B,); the
-        exploration noise is drawn from ``generator``."""
-        mean, log_std = self.distribution(obs)
-        if deterministic:
-            u = mean
-        else:
-            noise = torch.randn(
-                mean.shape, generator=generator, dtype=mean.dtype, device=mean.device
-            )
-            u = mean + noise * log_std.exp()
-        a = torch.tanh(u)
-        return a, tanh_gaussian_log_prob(u, a, mean, log_std)
-
-    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log pi(action | obs) (…,) of given actions in [-1, 1] (clamped off the bounds)."""
-        mean, log_std = self.distribution(obs)
-        a = action.clamp(-0.999, 0.999)
-        return tanh_gaussian_log_prob(torch.atanh(a), a, mean, log_std)
-
-
-class TwinQ(nn.Module):
-    def __init__(
-        self, obs_dim: int, action_dim: int, cfg: COMBOConfig, members: int | None = None
-    ) -> None:
-        super().__init__()
-
-        def net() -> nn.Module:
-            if members is None:
-                return mlp(obs_dim + action_dim, cfg.hidden, cfg.layers, 1)
-            return EnsembleMLP(members, obs_dim + action_dim, [cfg.hidden] * cfg.layers, 1)
-
-        self.q1, self.q2 = net(), net()
-
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat([obs, action], dim=-1)
-        return self.q1(x)[..., 0], self.q2(x)[..., 0]
-
-
-def conservative_lse(
-    critic: TwinQ,
-    actor: Actor,
-    obs: torch.Tensor,
-    next_obs: torch.Tensor,
-    n: int,
-    generator: torch.Generator,
-) -> torch.Tensor:
-    """Importance-sampled log Σ_a exp Q(s, a) per critic, (2, …, B) for states (…, B, S): ``n``
-    uniform actions, ``n`` policy actions at s and ``n`` at s' (CQL(H), as COMBO's code)."""
-    *lead, b, _ = obs.shape
-    a_dim = actor.action_dim
-    rep = obs.repeat_interleave(n, dim=-2)
-    rep_next = next_obs.repeat_interleave(n, dim=-2)
-    uniform = torch.rand(*lead, b * n, a_dim, generator=generator, device=obs.device) * 2 - 1
-    with torch.no_grad():
-        pi_s, logp_s = actor(rep, generator=generator)
-        pi_next, logp_next = actor(rep_next, generator=generator)
-    log_uniform = a_dim * math.log(0.5)
-    terms = []
-    for act, logp in (
-        (uniform, torch.full((*lead, b * n), log_uniform, device=obs.device)),
-        (pi_s, logp_s),
-        (pi_next, logp_next),
-    ):
-        q1, q2 = critic(rep, act)
-        terms.append(torch.stack([q1 - logp, q2 - logp]).reshape(2, *lead, b, n))
-    return torch.logsumexp(torch.cat(terms, dim=-1), dim=-1)
-
-
 class COMBO:
     """COMBO over a :class:`PersonalizedModel` for a box action space [low, high]^A.
 
@@ -309,9 +155,9 @@ class COMBO:
         self.obs_std = states.std(0).clamp_min(1e-6)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
-            self.actor = Actor(s, a, cfg)
-            self.critic = TwinQ(s, a, cfg)
-            self.target = TwinQ(s, a, cfg)
+            self.actor = Actor(s, a, cfg.hidden, cfg.layers)
+            self.critic = TwinQ(s, a, cfg.hidden, cfg.layers)
+            self.target = TwinQ(s, a, cfg.hidden, cfg.layers)
         for net in (self.actor, self.critic, self.target):
             net.to(device)
         self.target.load_state_dict(self.critic.state_dict())

@@ -4,7 +4,7 @@ Beyond the paper: §4.2 infers each test task's latents once, from five fixed tr
 robot whose payload changes or whose motor wears needs the latent re-inferred from the
 episode's own recent transitions. PLDMM's encoder reads a set of L transitions with no labels,
 so it can do that at no training cost; CaDM's baselines already do it (their context is the
-episode's last H transitions, :mod:`pldmm_offline.baselines.cadm`).
+episode's last H transitions, :mod:`pldmm_offline.methods.cadm`).
 
 * :class:`DriftSchedule` changes the true task during an episode: a switch to ``to`` at step
   ``at``, or a linear ramp there over ``ramp`` steps. :class:`DriftingEnv` applies it to a

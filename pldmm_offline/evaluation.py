@@ -130,7 +130,7 @@ def stateless(fn: Callable[[torch.Tensor], torch.Tensor]) -> Policy:
 @runtime_checkable
 class OnlineAdaptive(Protocol):
     """A personalized model that keeps adapting during the real episodes it plans in (CaDM's
-    context from each episode's own recent transitions, :mod:`pldmm_offline.baselines.cadm`):
+    context from each episode's own recent transitions, :mod:`pldmm_offline.methods.cadm`):
     :func:`episode_returns` tells it when its ``episodes`` start, every real transition of the
     episodes at ``index`` (the positions among all ``episodes``) and when they are over."""
 

@@ -40,7 +40,7 @@ class MetaModelConfig(RangedConfig):
     encoder_layers: int = 2  # not given in the paper
     encoder_ff_width: int = 128  # transformer feed-forward width; not given in the paper
     # task inference (§5.6): the code of a registered method of
-    # :mod:`pldmm_offline.inference`: transformer (PLDMM), mlp (PLDMM-MLP of Table 3), onehot
+    # :mod:`pldmm_offline.methods`: transformer (PLDMM), mlp (PLDMM-MLP of Table 3), onehot
     # and supervised (Table 4), oracle (the true task parameters as z)
     encoder: str = "transformer"
     mlp_encoder_width: int = 200  # Table 3
@@ -255,7 +255,7 @@ class MetaModel(nn.Module):
         discrete: whether actions are integer indices (one-hot encoded inside).
         cfg: architecture.
         encoder: builds E_d from (point size, cfg); PLDMM's transformer by default. The
-            methods of :mod:`pldmm_offline.inference` pass their own (PLDMM-MLP's MLP). Methods
+            methods of :mod:`pldmm_offline.methods` pass their own (PLDMM-MLP's MLP). Methods
             whose z does not come from contexts (oracle, one-hot) keep an unused transformer so
             that every checkpoint shares one layout.
     """
@@ -430,7 +430,7 @@ class MetaModel(nn.Module):
         """Loss = L_pred + beta * L_meta (Eq. 2), plus the reward model's NLL (Alg. 1, l. 22).
 
         ``z`` (B, N, Z) is the latent of each trajectory's N contexts, from the task-inference
-        method (:mod:`pldmm_offline.inference`): the encoder's for PLDMM; one per task (N = 1)
+        method (:mod:`pldmm_offline.methods`): the encoder's for PLDMM; one per task (N = 1)
         for the oracle and the one-hot code, whose N contexts would all give the same z.
         """
         # every target transition of a trajectory is predicted once per context: (B, T, N, ·)

@@ -24,7 +24,7 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
 from .adaptation import Personalized
-from .baselines.ensemble import member_rows, stack_mlps
+from .ensemble import member_rows, stack_mlps
 from .evaluation import Policy
 from .families import Params, TaskFamily
 from .families.base import RewardFn
@@ -198,7 +198,7 @@ def policies_act(agents: Sequence[PPO], owner: np.ndarray) -> Policy:
     """The deterministic actions of several PPO agents as one batched :data:`Policy`: episode
     ``e`` of the batch is run by ``agents[owner[e]]``, and every time step is one stacked
     forward pass over all running episodes
-    (:func:`~pldmm_offline.baselines.ensemble.stack_mlps`).
+    (:func:`~pldmm_offline.ensemble.stack_mlps`).
 
     Per row it is SB3's ``predict(obs, deterministic=True)``: the Gaussian's mean clipped to
     the action box, or the most probable action of the softmax over the logits."""

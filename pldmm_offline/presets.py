@@ -208,3 +208,9 @@ def baseline_preset(code: str) -> Preset:
     if code not in BASELINE_PRESETS:
         raise KeyError(f"no baseline preset {code!r} (presets: {', '.join(BASELINE_PRESETS)})")
     return BASELINE_PRESETS[code]
+
+
+def baseline_model(code: str) -> dict[str, Any]:
+    """Baseline ``code``'s model hyperparameters (its preset's ``model`` table): what its
+    config dataclass is built from."""
+    return dict(baseline_preset(code).values.get("model", {}))

@@ -15,7 +15,7 @@ import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar, Literal
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import torch
@@ -25,9 +25,6 @@ from .data import DataError, Transitions
 from .model import Batch, MetaModel, MetaModelConfig
 from .numerics import check_losses, check_parameters
 from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
-
-if TYPE_CHECKING:
-    from .inference import TaskInference
 
 
 @dataclass(frozen=True)
@@ -65,24 +62,28 @@ class TrainConfig(RangedConfig):
             )
 
 
-TaskInfo = Literal["none", "task_index", "task_params"]
-"""What a method reads about the training tasks besides their transitions."""
+class LossTerms(Protocol):
+    """One step's losses: a NamedTuple whose ``total`` is minimized; every field is logged."""
+
+    @property
+    def total(self) -> torch.Tensor: ...
+
+    def _asdict(self) -> dict[str, Any]: ...
 
 
-@dataclass(frozen=True)
-class TaskLabels:
-    """Per-row task information of the training data; only what the method needs is set."""
+class Trainable(Protocol):
+    """What the trainer asks of a method (the part of
+    :class:`~pldmm_offline.methods.protocol.TaskInference` that training uses): a batch
+    sampler, the number of steps and one step's loss. ``labels`` is passed through as given
+    (the method's :class:`~pldmm_offline.methods.protocol.TaskLabels`, or ``None``)."""
 
-    index: np.ndarray | None = None  # (T,) int64: the training task of each row
-    params: np.ndarray | None = None  # (T, P) float32: the true parameters of each row
+    def batches(
+        self, model: Any, data: Transitions, labels: Any, cfg: TrainConfig, device: str
+    ) -> Callable[[np.random.Generator], Any]: ...
 
-    @classmethod
-    def keep(cls, needs: TaskInfo, index: np.ndarray, params: np.ndarray) -> TaskLabels:
-        """The labels a method that ``needs`` this may see (PLDMM sees none)."""
-        return cls(
-            index=index if needs == "task_index" else None,
-            params=params if needs == "task_params" else None,
-        )
+    def steps(self, cfg: TrainConfig) -> int: ...
+
+    def loss(self, model: Any, batch: Any, step: int, cfg: TrainConfig) -> LossTerms: ...
 
 
 class ContextSampler:
@@ -153,7 +154,7 @@ def build_model(
     """A fresh :class:`MetaModel` initialized from ``seed``, normalizers fitted on ``data``.
 
     ``encoder`` builds E_d (PLDMM's transformer by default); the methods of
-    :mod:`pldmm_offline.inference` add what their latents need (label statistics, codes)."""
+    :mod:`pldmm_offline.methods` add what their latents need (label statistics, codes)."""
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         model = MetaModel(data.obs_dim, action_dim, data.discrete, cfg, encoder=encoder)
@@ -169,15 +170,15 @@ class Trainer:
 
     def __init__(
         self,
-        method: TaskInference[Any, Any],
+        method: Trainable,
         model: nn.Module,
         data: Transitions,
         cfg: TrainConfig,
         device: str = "cpu",
-        labels: TaskLabels | None = None,
+        labels: Any = None,
     ):
         self.method, self.model, self.cfg, self.device = method, model.to(device), cfg, device
-        self.sample = method.batches(self.model, data, labels or TaskLabels(), cfg, device)
+        self.sample = method.batches(self.model, data, labels, cfg, device)
         # fused Adam: one kernel for all parameters (+13 % steps/s at the HalfCheetah config)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
         self.rng = np.random.default_rng(cfg.seed)

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 import pldmm
-from pipelines.errors import PipelineError
+from pldmm.engine.errors import PipelineError
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = re.compile(r"```python\n(.*?)```", re.S)

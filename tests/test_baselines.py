@@ -8,10 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from pldmm.cli.app import app
 from typer.testing import CliRunner
 
-from cli.app import app
-from pldmm_offline.baselines.cadm import (
+from pldmm_offline.data import Transitions
+from pldmm_offline.evaluation import OnlineAdaptive, episode_returns
+from pldmm_offline.families import get_family
+from pldmm_offline.methods.cadm import (
     CaDMConfig,
     CaDMMethod,
     CaDMPersonalized,
@@ -19,11 +22,9 @@ from pldmm_offline.baselines.cadm import (
     build_cadm,
     last_windows,
 )
-from pldmm_offline.baselines.persim import PerSimConfig, PerSimMethod, adapt_persim
-from pldmm_offline.data import Transitions
-from pldmm_offline.evaluation import OnlineAdaptive, episode_returns
-from pldmm_offline.families import get_family
-from pldmm_offline.training import TaskLabels, TrainConfig, Trainer
+from pldmm_offline.methods.persim import PerSimConfig, PerSimMethod, adapt_persim
+from pldmm_offline.methods.protocol import TaskLabels
+from pldmm_offline.training import TrainConfig, Trainer
 from tests.test_model import toy_data
 
 THETAS = [-1.0, -0.5, 0.5, 1.0]  # s' = 0.9 s + theta * a

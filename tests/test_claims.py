@@ -7,13 +7,13 @@ import shutil
 from pathlib import Path
 
 import pytest
+from pldmm.cli.app import app
+from pldmm.lake.store import Lake
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.store import Lake
-from pipelines.claims import Comparison, decide, interval, verdict
-from pipelines.report_render import build
-from pipelines.sweep import load_sweep
+from pldmm.engine.sweep import load_sweep
+from pldmm.report.claims import Comparison, decide, interval, verdict
+from pldmm.report.render import build
 
 runner = CliRunner()
 REPO = Path(__file__).resolve().parent.parent
@@ -41,7 +41,7 @@ def test_the_interval_is_students_t_over_the_seeds():
 
 
 def _rows(method: str, errors: dict[int, list[float]], variant: str = "") -> list[dict]:
-    """Long-form rows (pipelines.report.COLUMNS) of one method: per seed, five test tasks'
+    """Long-form rows (pldmm.report.gather.COLUMNS) of one method: per seed, five test tasks'
     errors; tasks 1 and 5 out of range (as CartPole(force)'s forces 3 and 18)."""
     out = []
     for seed, errs in errors.items():
@@ -92,7 +92,7 @@ def test_a_seed_missing_a_task_of_the_group_is_left_out():
 def test_a_claim_holds_only_when_every_comparison_holds():
     yes = Comparison("a", "s", (0, 1, 2), (-1.0, -1.1, -0.9), 0.0, True)
     unsure = Comparison("b", "s", (0, 1, 2), (-1.0, 1.1, -0.9), 0.0, True)
-    from pipelines.claims import ClaimResult
+    from pldmm.report.claims import ClaimResult
 
     assert ClaimResult("C", "x", "t", (yes, yes)).verdict == "holds"
     assert ClaimResult("C", "x", "t", (yes, unsure)).verdict == "inconclusive"
@@ -177,7 +177,7 @@ def test_docs_claims_md_is_what_the_report_regenerates_from_results(tmp_path):
     if not results.is_dir():
         pytest.skip("no results/ in this checkout")
     committed = (REPO / "docs" / "claims.md").read_text()
-    from cli.report_cmds import _keys
+    from pldmm.cli.report_cmds import _keys
 
     evals, datasets = _keys([REPO / "pipelines" / "sweeps" / "claims.toml"])  # the protocol's
     build(Lake(results, create=False), tmp_path, evals, datasets, formats=("md",))

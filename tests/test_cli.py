@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 import torch
 from conftest import TINY_COMBO
+from pldmm.cli.app import app
+from pldmm.cli.common import out
 from typer.testing import CliRunner
-
-from cli.app import app
-from cli.common import out
 
 runner = CliRunner()
 
@@ -124,7 +123,7 @@ def test_a_folder_that_is_not_a_lake_is_refused(tmp_path, tiny_doc):
 
 
 def test_behavior_algo_is_resolved_by_the_action_space(tmp_path, tiny_doc):
-    from pipelines.spec import spec_from_dict
+    from pldmm.engine.spec import spec_from_dict
 
     assert spec_from_dict(tiny_doc).behavior.algo == "dqn"
     doc = {"pipeline": {"family": "point_robot"}}
@@ -139,7 +138,7 @@ def test_behavior_algo_is_resolved_by_the_action_space(tmp_path, tiny_doc):
 def test_every_pipeline_file_parses():
     from pathlib import Path
 
-    from pipelines.spec import load_spec
+    from pldmm.engine.spec import load_spec
 
     files = sorted(Path(__file__).resolve().parents[1].joinpath("pipelines").glob("*.toml"))
     names = {f.stem for f in files}
@@ -209,7 +208,7 @@ def test_ppo_stage_adds_ppo_return_to_the_results(tmp_path, tiny_doc):
     doc = json.loads(r.stdout)
     assert "ppo" in doc["stages"]
     assert all(math.isfinite(row["ppo_return"]["mean"]) for row in doc["results"])
-    from lake.store import Lake
+    from pldmm.lake.store import Lake
 
     art = Lake(tmp_path / "lake").find(doc["stages"]["ppo"]["key"])
     row = json.loads(art.file("results.json").read_text())[0]

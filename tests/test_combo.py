@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from pldmm_offline.adaptation import PersonalizedModel
-from pldmm_offline.combo import COMBO, Batch, COMBOConfig, train_combo
+from pldmm_offline.combo import COMBO, COMBOConfig, train_combo
 from pldmm_offline.numerics import NonFiniteError
+from pldmm_offline.offpolicy import Batch
 
 
 class Drift:

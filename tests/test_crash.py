@@ -13,11 +13,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pldmm.cli.app import app
+from pldmm.lake.store import KINDS, MANIFEST
 from test_cli import write_pipeline
 from typer.testing import CliRunner
-
-from cli.app import app
-from lake.store import KINDS, MANIFEST
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,7 +26,7 @@ KILLS = 6
 def _pldmm(*args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "cli.app", *args],
+        [sys.executable, "-m", "pldmm.cli.app", *args],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

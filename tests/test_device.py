@@ -10,15 +10,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from pldmm.cli.app import app
 from test_cli import write_pipeline
 from typer.testing import CliRunner
 
-from cli.app import app
-from pipelines.cache import OMRL_CODES
-from pipelines.errors import PipelineError
-from pipelines.progress import Reporter
-from pipelines.spec import spec_from_dict
-from pipelines.stages import make_context
+from pldmm.engine.cache import OMRL_CODES
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.progress import Reporter
+from pldmm.engine.spec import spec_from_dict
+from pldmm.stages import make_context
 from pldmm_offline.device import DeviceError, parse_device, runtime_device
 
 runner = CliRunner()

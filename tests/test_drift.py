@@ -8,17 +8,17 @@ import json
 import numpy as np
 import pytest
 import torch
+from pldmm.cli.app import app
+from pldmm.lake.store import Lake
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.store import Lake
-from pipelines.cache import plan
-from pipelines.context import load_personalized
-from pipelines.errors import PipelineError
-from pipelines.progress import Reporter
-from pipelines.runner import run_pipeline
-from pipelines.spec import spec_from_dict
-from pipelines.stages import make_context
+from pldmm.engine.cache import plan
+from pldmm.engine.context import load_personalized
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.engine.spec import spec_from_dict
+from pldmm.stages import make_context
 from pldmm_offline.drift import (
     DriftingEnv,
     DriftSchedule,
@@ -139,7 +139,7 @@ def test_online_latents_are_the_encoders_on_the_windows_own_transitions(tiny_doc
     assert torch.equal(fixed.latents[0], base.z)
     assert model.errors.per_episode[0] == pytest.approx(fixed.errors.per_episode[0])
     # a controller outside the framework: one batch of episodes in step, another size refused
-    from pipelines.stages import planner_for
+    from pldmm.stages import planner_for
     from pldmm_offline.drift import DriftError, OnlineController
     from pldmm_offline.evaluation import EvaluateConfig
 

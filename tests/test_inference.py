@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from pldmm_offline.inference import TaskLabels, TaskSetting, get_method, methods
+from pldmm_offline.methods.protocol import TaskLabels, TaskSetting
+from pldmm_offline.methods.registry import get_method, methods
 from pldmm_offline.model import MetaModelConfig
 from pldmm_offline.training import TrainConfig, Trainer
 from tests.test_model import toy_data

@@ -9,12 +9,12 @@ import sys
 import textwrap
 
 import pytest
+from pldmm.lake.store import Lake
 
-from lake.store import Lake
-from pipelines.cache import OMRL_CODES, plan
-from pipelines.progress import Reporter
-from pipelines.runner import run_pipeline
-from pipelines.spec import spec_from_dict
+from pldmm.engine.cache import OMRL_CODES, plan
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.engine.spec import spec_from_dict
 from pldmm_offline.families import get_family, register_family
 
 COMPUTED = ("collect", "train", "adapt", "evaluate")  # random data: no behavior stage
@@ -176,8 +176,8 @@ def test_keys_are_the_same_in_a_fresh_process(tiny_doc):
     """The fingerprint hashes nothing process-specific (addresses, hash seeds)."""
     code = textwrap.dedent(f"""
         import json
-        from pipelines.cache import plan
-        from pipelines.spec import spec_from_dict
+        from pldmm.engine.cache import plan
+        from pldmm.engine.spec import spec_from_dict
         doc = json.loads({json.dumps(json.dumps(tiny_doc))})
         print(json.dumps({{s: k.key for s, k in plan(spec_from_dict(doc)).items()}}))
     """)

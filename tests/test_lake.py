@@ -9,12 +9,11 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
+from pldmm.cli.app import app
+from pldmm.lake.errors import LakeError
+from pldmm.lake.store import Lake
+from pldmm.lake.transitions import read_task, to_table
 from typer.testing import CliRunner
-
-from cli.app import app
-from lake.errors import LakeError
-from lake.store import Lake
-from lake.transitions import read_task, to_table
 
 runner = CliRunner()
 
@@ -113,9 +112,9 @@ def test_bad_files_are_rejected_with_one_line(tmp_path):
 
 
 def test_hdf5_holds_the_same_content_as_parquet(tiny_run, tiny_doc, tmp_path):
-    from pipelines.progress import Reporter
-    from pipelines.spec import spec_from_dict
-    from pipelines.stages import load_split, make_context, run_stage
+    from pldmm.engine.progress import Reporter
+    from pldmm.engine.spec import spec_from_dict
+    from pldmm.stages import load_split, make_context, run_stage
 
     lake, spec, result = tiny_run
     tiny_doc["collect"]["format"] = "hdf5"
@@ -185,9 +184,10 @@ def test_pandas_and_duckdb_read_the_lake_without_our_code(tiny_run):
 
 
 def test_a_damaged_upstream_artifact_stops_the_next_stage(tiny_run, tmp_path):
-    from lake.errors import LakeError as Damaged
-    from pipelines.progress import Reporter
-    from pipelines.stages import make_context, run_stage
+    from pldmm.lake.errors import LakeError as Damaged
+
+    from pldmm.engine.progress import Reporter
+    from pldmm.stages import make_context, run_stage
 
     lake, spec, result = tiny_run
     shutil.copytree(lake.root, tmp_path / "lake")
@@ -203,7 +203,7 @@ def test_a_damaged_upstream_artifact_stops_the_next_stage(tiny_run, tmp_path):
 
 
 def test_truncated_hdf5_is_rejected(tmp_path):
-    from lake.transitions import write_task_hdf5
+    from pldmm.lake.transitions import write_task_hdf5
 
     folder = tmp_path / "ds"
     path = write_task_hdf5(folder, "train-00", _cols(), {})

@@ -13,13 +13,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from pldmm.cli.app import app
+from pldmm.lake.errors import LakeError
+from pldmm.lake.store import Lake
+from pldmm.lake.transitions import COLUMNS, write_task
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.errors import LakeError
-from lake.store import Lake
-from lake.transitions import COLUMNS, write_task
-from pipelines.sharing import export_minari
+from pldmm.sharing import export_minari
 from pldmm_offline.collection import collect_task
 from pldmm_offline.families import get_family
 
@@ -181,7 +181,7 @@ def test_a_parquet_import_whose_tasks_json_is_a_symlink_is_refused(tmp_path, lak
 
 
 def test_trajectories_from_a_folder_with_a_symlinked_file_are_refused(tmp_path, episodes):
-    from lake.trajectories import read_trajectories
+    from pldmm.lake.trajectories import read_trajectories
 
     folder = write_exported(tmp_path / "mine", episodes)
     part = folder / "transitions" / "task=train-00" / "part-0.parquet"
@@ -313,8 +313,8 @@ def test_continuous_actions_outside_their_box_are_refused(tmp_path, lake):
 
 
 def test_a_task_table_outside_the_family_domain_is_refused(tiny_doc):
-    from pipelines.errors import PipelineError
-    from pipelines.spec import spec_from_dict
+    from pldmm.engine.errors import PipelineError
+    from pldmm.engine.spec import spec_from_dict
 
     tiny_doc["tasks"] = {"train": [{"force": 5.0}, {"force": -1e30}]}
     with pytest.raises(PipelineError, match="outside"):
@@ -386,7 +386,7 @@ def test_a_minari_dataset_over_the_row_cap_is_refused_from_its_metadata(
 
 
 def test_an_npz_over_the_row_cap_is_refused_before_it_is_decompressed(tmp_path, monkeypatch):
-    from lake.trajectories import read_trajectories
+    from pldmm.lake.trajectories import read_trajectories
 
     n = 200
     np.savez_compressed(tmp_path / "mine.npz", obs=np.zeros((n, 4), np.float32),
@@ -440,9 +440,8 @@ def test_the_sweep_cell_cap_can_be_lowered(tmp_path, monkeypatch):
 
 
 def test_the_scale_benchmark_runs_at_a_tiny_size():
+    from pldmm.cli.app import app
     from typer.testing import CliRunner
-
-    from cli.app import app
 
     sizes = ["--artifacts", "12,24", "--transitions", "2000,4000", "--cells", "3,6"]
     res = CliRunner().invoke(app, ["bench", "scale", *sizes, "--steps", "2", "--json"])

@@ -16,18 +16,17 @@ from pathlib import Path
 import minari
 import pyarrow.fs as pafs
 import pytest
+from pldmm.cli.app import app
+from pldmm.lake.errors import LakeError
+from pldmm.lake.remote import RemoteLake
+from pldmm.lake.store import Lake
+from pldmm.lake.transitions import read_task
 from test_lake_edges import episodes, refused, snapshot, write_exported  # noqa: F401
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.errors import LakeError
-from lake.remote import RemoteLake
-from lake.store import Lake
-from lake.transitions import read_task
-
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
-CLI = "import sys; from cli.app import main; sys.argv = ['pldmm', *sys.argv[1:]]; main()"
+CLI = "import sys; from pldmm.cli.app import main; sys.argv = ['pldmm', *sys.argv[1:]]; main()"
 
 
 def _child(code: str, *args: str, fsize: int | None = None) -> subprocess.CompletedProcess:
@@ -116,9 +115,8 @@ def test_a_dataset_with_an_unknown_parameter_exports_nothing(tmp_path, episodes)
     """A dataset committed before parameters were checked on import (here: written through the
     lake's own commit) names a parameter the family lacks: the export refuses it before any
     Minari dataset is written, instead of crashing at that task."""
+    from pldmm.lake.transitions import write_task
     from test_lake_edges import FORCES, columns
-
-    from lake.transitions import write_task
 
     store = Lake(tmp_path / "lake")
     tasks = [{"task_id": t, "split": t.split("-")[0], "params": {"force": f}}
@@ -225,13 +223,13 @@ def test_an_import_that_cannot_write_is_one_line_and_commits_nothing(
 
 
 def test_a_checkpoint_that_cannot_be_written_leaves_no_partial_file(tmp_path):
-    from lake.work import WorkArea
+    from pldmm.lake.work import WorkArea
 
     work = WorkArea(tmp_path / "work")
     save = """
         import sys, torch
         from pathlib import Path
-        from lake.work import WorkArea
+        from pldmm.lake.work import WorkArea
         try:
             WorkArea(Path(sys.argv[1])).save_checkpoint("checkpoint", {"w": torch.zeros(10**5)})
         except OSError as e:

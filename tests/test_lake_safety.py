@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 import torch
 from packaging.requirements import Requirement
+from pldmm.cli.app import app
+from pldmm.lake.errors import LakeError
+from pldmm.lake.store import MANIFEST, Lake
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.errors import LakeError
-from lake.store import MANIFEST, Lake
-from pipelines.sharing import export_parquet
+from pldmm.sharing import export_parquet
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,7 +76,7 @@ def test_an_imported_task_id_with_dots_is_refused_and_nothing_is_written(tiny_ru
     "bad", ["", "/etc/passwd", "../x", "a/../../b", "a//b", "a/./b", "a\x00b", "..", "task=.."]
 )
 def test_name_validators_refuse_paths(bad):
-    from lake.names import check_file_name, check_task_id
+    from pldmm.lake.names import check_file_name, check_task_id
 
     with pytest.raises(LakeError):
         check_task_id(bad)
@@ -86,7 +86,7 @@ def test_name_validators_refuse_paths(bad):
 
 
 def test_name_validators_accept_the_lake_names():
-    from lake.names import check_file_name, check_task_id
+    from pldmm.lake.names import check_file_name, check_task_id
 
     assert check_task_id("train-00") == "train-00" and check_task_id("test-123") == "test-123"
     for bad in ("train-", "TRAIN-01", "valid-01", "train-01 ", "train-1x"):
@@ -186,7 +186,7 @@ def _write_hostile_h5(path: Path, how: str, secret: Path) -> None:
 
 @pytest.mark.parametrize("how", ["external", "link", "virtual"])
 def test_hdf5_that_maps_onto_other_files_is_refused(how, tmp_path):
-    from lake.transitions import read_task
+    from pldmm.lake.transitions import read_task
 
     folder = tmp_path / "ds"
     path = folder / "transitions" / "task=train-00" / "part-0.h5"
@@ -199,7 +199,7 @@ def test_hdf5_that_maps_onto_other_files_is_refused(how, tmp_path):
 def test_an_import_of_hostile_hdf5_exits_2_and_commits_nothing(how, tiny_run, tmp_path):
     lake, _, _ = tiny_run
     folder = export_parquet(lake, _parquet_dataset(lake).key, tmp_path / "shared")
-    from lake.transitions import read_task
+    from pldmm.lake.transitions import read_task
 
     cols, _ = read_task(folder, "train-00")
     part = folder / "transitions" / "task=train-00" / "part-0.parquet"
@@ -234,7 +234,7 @@ def test_an_import_of_hostile_hdf5_exits_2_and_commits_nothing(how, tiny_run, tm
 
 
 def test_a_d4rl_file_that_maps_onto_another_file_is_refused(tmp_path):
-    from lake.layouts import read_d4rl
+    from pldmm.lake.layouts import read_d4rl
 
     secret = tmp_path / "secret.h5"
     with h5py.File(secret, "w") as s:
@@ -308,7 +308,7 @@ def test_a_kill_between_the_renames_of_force_leaves_the_old_artifact(tmp_path):
     p = _child(
         """
         import os, signal, sys
-        from lake.store import Lake
+        from pldmm.lake.store import Lake
         real = os.rename
         def rename(src, dst):
             real(src, dst)
@@ -337,7 +337,7 @@ def test_two_runs_of_one_key_at_once_both_succeed_with_one_artifact(tiny_run, tm
     shutil.copytree(lake.root, copy)
     tiny_doc["train"].update(steps=120, checkpoint_every=1)  # a new key; many checkpoints
     pipe = write_pipeline(tmp_path / "tiny.toml", tiny_doc)
-    code = "import sys; from cli.app import main; sys.argv = ['pldmm', *sys.argv[1:]]; main()"
+    code = "import sys; from pldmm.cli.app import main; sys.argv = ['pldmm', *sys.argv[1:]]; main()"
     procs = [_child(code, "train", pipe, "--lake", str(copy), "-q") for _ in range(2)]
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], [e for _, e in outs]
@@ -350,7 +350,7 @@ def test_two_runs_of_one_key_at_once_both_succeed_with_one_artifact(tiny_run, tm
 
 # ----- 6. integrity end to end -------------------------------------------------------------
 def test_units_and_checkpoints_are_hashed_and_a_damaged_one_is_redone(tmp_path):
-    from lake.work import WorkArea
+    from pldmm.lake.work import WorkArea
 
     work = WorkArea(tmp_path / "work")
     with work.write_unit("train-00") as tmp:
@@ -396,9 +396,9 @@ def test_an_artifact_swapped_in_under_a_known_key_is_detected_downstream(
 ):
     from test_cli import write_pipeline
 
-    from pipelines.progress import Reporter
-    from pipelines.runner import run_pipeline
-    from pipelines.spec import spec_from_dict
+    from pldmm.engine.progress import Reporter
+    from pldmm.engine.runner import run_pipeline
+    from pldmm.engine.spec import spec_from_dict
 
     lake, spec, result = tiny_run
     copy = Lake(tmp_path / "lake")

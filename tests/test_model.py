@@ -4,7 +4,9 @@ import numpy as np
 import torch
 
 from pldmm_offline.data import EpisodeBuilder
-from pldmm_offline.inference import ONEHOT, ORACLE, PLDMM, PLDMM_MLP, SUPERVISED, TaskLabels
+from pldmm_offline.methods.ablations import ONEHOT, ORACLE, SUPERVISED
+from pldmm_offline.methods.pldmm import PLDMM, PLDMM_MLP
+from pldmm_offline.methods.protocol import TaskLabels
 from pldmm_offline.model import Batch, MetaModel, MetaModelConfig, ensemble_std
 from pldmm_offline.training import ContextSampler, TrainConfig, Trainer, build_model
 

@@ -6,9 +6,9 @@ import math
 
 import torch
 
-from pldmm_offline.combo import Batch
-from pldmm_offline.omrl import OfflineMetaPolicy
+from pldmm_offline.offpolicy import Batch
 from pldmm_offline.omrl.focal import FOCAL, FOCALConfig
+from pldmm_offline.omrl.protocol import OfflineMetaPolicy
 
 GOALS = (-1.0, 1.0)
 
@@ -163,13 +163,13 @@ def test_a_killed_meta_training_resumes_from_its_last_curve_point(tmp_path):
     from pathlib import Path
 
     import pytest
+    from pldmm.lake.store import Lake
 
-    from lake.store import Lake
-    from pipelines.cache import plan
-    from pipelines.progress import Bar, Reporter
-    from pipelines.runner import run_pipeline
-    from pipelines.spec import load_spec
-    from pipelines.stages import make_context, run_stage
+    from pldmm.engine.cache import plan
+    from pldmm.engine.progress import Bar, Reporter
+    from pldmm.engine.runner import run_pipeline
+    from pldmm.engine.spec import load_spec
+    from pldmm.stages import make_context, run_stage
 
     text = (Path(__file__).parents[1] / "pipelines" / "omrl_quick.toml").read_text()
     pipe = tmp_path / "omrl.toml"

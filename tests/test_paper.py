@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from pldmm.cli.app import app
+from pldmm.lake.transitions import read_task
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.transitions import read_task
-from pipelines.table6 import beside_table6
+from pldmm.report.table6 import beside_table6
 from pldmm_offline import paper
 from pldmm_offline.families import get_family
 

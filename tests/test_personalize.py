@@ -6,15 +6,15 @@ import sys
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from pldmm.cli.app import app
+from pldmm.lake.store import Lake
+from pldmm.lake.transitions import to_table
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.store import Lake
-from lake.transitions import to_table
-from pipelines.personalize import load_personalized_artifact, personalize
-from pipelines.progress import Reporter
-from pipelines.spec import spec_from_dict
-from pipelines.stages import make_context, run_stage
+from pldmm.engine.progress import Reporter
+from pldmm.engine.spec import spec_from_dict
+from pldmm.stages import make_context, run_stage
+from pldmm.stages.personalize import load_personalized_artifact, personalize
 from pldmm_offline.collection import collect_task
 from pldmm_offline.evaluation import prediction_error
 from pldmm_offline.families import get_family
@@ -179,7 +179,7 @@ def test_plan_and_ppo_run_on_the_personalized_model(trained, tmp_path, monkeypat
 
 
 def test_a_minari_dataset_id_is_a_source_too(trained, tmp_path):
-    from pipelines.sharing import export_minari
+    from pldmm.sharing import export_minari
 
     lake, model_key, _, _, _ = trained
     collect = lake.get("models", model_key).manifest["inputs"]["upstream"]["collect"]

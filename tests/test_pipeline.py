@@ -9,17 +9,17 @@ import pytest
 import torch
 from conftest import StopAfter
 from gymnasium.utils.env_checker import check_env
+from pldmm.lake.errors import MissingArtifactError
+from pldmm.lake.store import MANIFEST, Lake
 
-from lake.errors import MissingArtifactError
-from lake.store import MANIFEST, Lake
-from pipelines.cache import KINDS, plan
-from pipelines.errors import PipelineError
-from pipelines.progress import Bar, Reporter
-from pipelines.spec import spec_from_dict
-from pipelines.stages import load_model, load_personalized, load_split, make_context, run_stage
+from pldmm.engine.cache import KINDS, plan
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.progress import Bar, Reporter
+from pldmm.engine.spec import spec_from_dict
+from pldmm.stages import load_model, load_personalized, load_split, make_context, run_stage
 from pldmm_offline.adaptation import PersonalizedEnv
 from pldmm_offline.families import get_family
-from pldmm_offline.inference import ORACLE
+from pldmm_offline.methods.ablations import ORACLE
 
 
 def test_tiny_run_has_five_finite_results(tiny_run):
@@ -145,7 +145,7 @@ def test_train_resumes_from_its_checkpoint(tiny_run, tiny_doc, tmp_path):
     # the resumed run's time is not the whole training's: the estimator learns nothing from it
     assert fresh.get(k.kind, k.key).manifest["timing"]["partial"] is True
     assert lake.get(k.kind, k.key).manifest["timing"]["partial"] is False
-    from pipelines.estimate import RateBook
+    from pldmm.engine.estimate import RateBook
 
     units = {k.key: ("train", k.kind, spec)}
     assert RateBook.from_lake(fresh, units).samples == []
@@ -208,7 +208,7 @@ def test_replay_mode_keeps_each_tasks_own_training_experience(tmp_path, tiny_doc
 
 @pytest.mark.parametrize("encoder", ["mlp", "oracle", "onehot", "supervised"])
 def test_task_inference_switches_run_from_a_pipeline(tmp_path, tiny_doc, encoder):
-    from pipelines.runner import run_pipeline
+    from pldmm.engine.runner import run_pipeline
 
     tiny_doc["model"]["encoder"] = encoder
     if encoder == "onehot":
@@ -224,7 +224,7 @@ def test_task_inference_switches_run_from_a_pipeline(tmp_path, tiny_doc, encoder
 
 def test_oracle_is_reported_next_to_pldmm_by_evaluate(tmp_path, tiny_doc):
     """[oracle]: its own model artifact, and evaluate's rows gain the oracle's errors."""
-    from pipelines.runner import run_pipeline
+    from pldmm.engine.runner import run_pipeline
 
     tiny_doc["oracle"] = {"steps": 15, "mpc": False}
     spec = spec_from_dict(tiny_doc)
@@ -266,7 +266,7 @@ def test_a_baseline_that_needs_its_own_data_gets_its_own_collect(tmp_path, tiny_
     """PerSim (§5.2) trains on 100 tasks evenly spaced over the training range, one trajectory
     each: a collect stage of its own; PerSim-M shares the pipeline's collect; both adapt to and
     are evaluated on the pipeline's test tasks."""
-    from pipelines.runner import run_pipeline
+    from pldmm.engine.runner import run_pipeline
 
     tiny_doc["baselines"] = {"methods": ["persim", "persim_m"], "steps": 10, "mpc": False}
     spec = spec_from_dict(tiny_doc)

@@ -7,11 +7,11 @@ import sys
 import textwrap
 
 import pytest
+from pldmm.lake.store import Lake
 
-from lake.store import Lake
-from pipelines.progress import Reporter
-from pipelines.runner import run_pipeline
-from pipelines.spec import spec_from_dict
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.engine.spec import spec_from_dict
 from pldmm_offline.families import FamilyError, PluginError, get_family, load_plugin_families
 
 PLUGIN = """
@@ -112,7 +112,7 @@ def test_a_plugin_that_fails_to_import_is_skipped_in_one_line(tmp_path, monkeypa
     assert "broken_plugin_demo" not in load_plugin_families(on_skip=lines.append)
     assert len(lines) == 1 and "'broken_plugin_demo'" in lines[0] and "skipped" in lines[0]
     assert "ModuleNotFoundError" in lines[0]
-    from cli.app import main
+    from pldmm.cli.app import main
 
     monkeypatch.setattr(sys, "argv", ["pldmm", "families", "--json"])
     with pytest.raises(SystemExit) as done:
@@ -128,7 +128,7 @@ def test_a_plugin_with_a_bad_family_is_one_line_and_exit_2(tmp_path, monkeypatch
     with pytest.raises(PluginError, match="plug-in 'bad_family_demo'.*user_cartpole_bad"):
         load_plugin_families()
     sys.modules.pop("bad_family_demo", None)
-    from cli.app import main
+    from pldmm.cli.app import main
 
     monkeypatch.setattr(sys, "argv", ["pldmm", "families"])
     with pytest.raises(SystemExit) as done:

@@ -9,19 +9,20 @@ import numpy as np
 import pytest
 import torch
 from conftest import TINY_COMBO
+from pldmm.lake.store import Lake
 from stable_baselines3 import PPO
 from test_combo import make as make_combo
 
-from lake.store import Lake
-from pipelines.context import seed_for
-from pipelines.progress import Reporter
-from pipelines.runner import run_pipeline
-from pipelines.spec import spec_from_dict
-from pldmm_offline.baselines.ensemble import member_rows, stack_mlps
-from pldmm_offline.combo import Actor, actors_act, train_combo, train_combos
+from pldmm.engine.context import seed_for
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.engine.spec import spec_from_dict
+from pldmm_offline.combo import actors_act, train_combo, train_combos
+from pldmm_offline.ensemble import member_rows, stack_mlps
 from pldmm_offline.evaluation import episode_returns, episode_seeds, mpc_return, stateless
 from pldmm_offline.families import get_family, register_family
 from pldmm_offline.model import mlp
+from pldmm_offline.offpolicy import Actor
 from pldmm_offline.ppo import policy_act
 
 
@@ -157,7 +158,7 @@ def test_combo_stage_returns_are_each_actor_evaluated_alone(tmp_path, tiny_doc):
     low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
     rows = json.loads(art.file("results.json").read_text())
     for i, row in enumerate(rows):  # the old path: one test task's episodes at a time
-        actor = Actor(obs_dim, space.shape[0], cfg)
+        actor = Actor(obs_dim, space.shape[0], cfg.hidden, cfg.layers)
         actor.load_state_dict(torch.load(art.file(f"combo-{row['task_id']}.pt"), weights_only=True))
 
         def act(obs, actor=actor):
@@ -179,9 +180,8 @@ def test_combo_stage_returns_are_each_actor_evaluated_alone(tmp_path, tiny_doc):
 
 
 def test_bench_policy_eval_and_combo_report_their_rates():
+    from pldmm.cli.app import app
     from typer.testing import CliRunner
-
-    from cli.app import app
 
     runner = CliRunner()
     args = ["bench", "policy-eval", "--setting", "point_robot", "--tasks", "2", "--runs", "2"]
@@ -206,9 +206,8 @@ def test_bench_policy_eval_and_combo_report_their_rates():
 
 
 def test_bench_ppo_and_omrl_report_steps_per_cpu_second():
+    from pldmm.cli.app import app
     from typer.testing import CliRunner
-
-    from cli.app import app
 
     runner = CliRunner()
     r = runner.invoke(
@@ -231,9 +230,9 @@ def test_a_killed_ppo_stage_resumes_at_the_first_untrained_run(tmp_path, tiny_do
     import contextlib
     import shutil
 
-    from pipelines.cache import plan
-    from pipelines.progress import Bar
-    from pipelines.stages import make_context, run_stage
+    from pldmm.engine.cache import plan
+    from pldmm.engine.progress import Bar
+    from pldmm.stages import make_context, run_stage
 
     tiny_doc["tasks"] = {"test": [{"force": 7.0}, {"force": 13.0}]}
     tiny_doc["ppo"] = {"timesteps": 64, "num_envs": 2, "n_steps": 32, "batch_size": 32,

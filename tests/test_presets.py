@@ -7,11 +7,12 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.errors import PipelineError
-from pipelines.spec import load_spec, spec_from_dict
-from pldmm_offline import bench, paper
+from pldmm.bench import method as bench
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.spec import load_spec, spec_from_dict
+from pldmm_offline import paper
 from pldmm_offline.families import get_family
-from pldmm_offline.inference import methods
+from pldmm_offline.methods.registry import methods
 from pldmm_offline.presets import (
     BASELINE_PRESETS,
     SETTING_COLUMNS,

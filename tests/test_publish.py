@@ -8,17 +8,17 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from pldmm.cli.app import app
+from pldmm.cli.publish_cmds import folder_bytes
+from pldmm.lake.publish import BUDGET_BYTES, PublishRule, is_published, open_published, publish
+from pldmm.lake.store import MANIFEST, Lake, not_published
 from typer.testing import CliRunner
 
-from cli.app import app
-from cli.publish_cmds import folder_bytes
-from lake.publish import BUDGET_BYTES, PublishRule, is_published, open_published, publish
-from lake.store import MANIFEST, Lake, not_published
-from pipelines.cache import plan
-from pipelines.errors import PipelineError
-from pipelines.progress import Reporter
-from pipelines.runner import run_pipeline
-from pipelines.stages import make_context
+from pldmm.engine.cache import plan
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.stages import make_context
 
 runner = CliRunner()
 REPO = Path(__file__).resolve().parent.parent
@@ -96,7 +96,7 @@ def test_verify_passes_reports_what_was_left_out_and_flags_a_flipped_byte(source
 def test_a_published_lake_runs_no_stage_and_restore_resumes_in_a_working_lake(
     source, tmp_path, tiny_doc
 ):
-    from pipelines.spec import spec_from_dict
+    from pldmm.engine.spec import spec_from_dict
 
     src, dst = Lake(source), open_published(tmp_path / "results")
     publish(src, dst, src.list(), PublishRule(max_file_bytes=4096))
@@ -141,7 +141,7 @@ def test_every_artifact_records_its_provenance(tiny_run):
 def test_the_report_on_two_lakes_counts_a_key_once_and_shows_provenance(
     source, tmp_path, tiny_doc
 ):
-    from pipelines.spec import spec_from_dict
+    from pldmm.engine.spec import spec_from_dict
 
     src, toml = Lake(source), str(_pipeline_file(tmp_path, tiny_doc))
     key = plan(spec_from_dict(tiny_doc))["evaluate"].key
@@ -182,7 +182,7 @@ def test_the_size_budget_of_the_committed_results_lake():
 
 
 def test_publish_warns_when_the_budget_is_exceeded(source, tmp_path, monkeypatch):
-    import cli.publish_cmds as cmds
+    import pldmm.cli.publish_cmds as cmds
 
     monkeypatch.setattr(cmds, "BUDGET_BYTES", 1000)  # a budget the tiny lake exceeds
     res = _cli("lake", "publish", Lake(source).list("evals")[0].key, "--lake", str(source),
@@ -194,7 +194,7 @@ def test_publish_warns_when_the_budget_is_exceeded(source, tmp_path, monkeypatch
 def test_a_working_lake_refuses_a_copied_partial_artifact_and_nothing_is_made_in_results(
     source, tmp_path
 ):
-    from lake.errors import LakeError
+    from pldmm.lake.errors import LakeError
 
     src, dst = Lake(source), open_published(tmp_path / "results")
     publish(src, dst, src.list("evals"), PublishRule(max_file_bytes=4096))

@@ -5,12 +5,12 @@ import dataclasses
 import typing
 
 import pytest
+from pldmm.cli.app import app
 from test_cli import write_pipeline
 from typer.testing import CliRunner
 
-from cli.app import app
-from pipelines.errors import PipelineError
-from pipelines.spec import OPTIONAL_SECTIONS, SECTIONS, spec_from_dict
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.spec import OPTIONAL_SECTIONS, SECTIONS, spec_from_dict
 
 runner = CliRunner()
 

@@ -6,13 +6,13 @@ import pytest
 import torch
 from test_model import SMALL, toy_data
 
-from pipelines.context import seed_for
-from pipelines.errors import PipelineError
-from pipelines.progress import Reporter
-from pipelines.spec import spec_from_dict
-from pipelines.stages import load_model, load_split, make_context, run_stage
+from pldmm.engine.context import seed_for
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.progress import Reporter
+from pldmm.engine.spec import spec_from_dict
+from pldmm.stages import load_model, load_split, make_context, run_stage
 from pldmm_offline.adaptation import AdaptConfig
-from pldmm_offline.inference import PLDMM
+from pldmm_offline.methods.pldmm import PLDMM
 from pldmm_offline.refine import (
     MemberTransitions,
     fit_probe,
@@ -122,7 +122,7 @@ def test_paired_evaluation_uses_the_same_episodes_with_and_without_refinement(ti
 
 
 def test_compare_unrefined_keys_evaluate_only(tiny_doc):
-    from pipelines.cache import plan
+    from pldmm.engine.cache import plan
 
     base = plan(spec_from_dict(tiny_doc))
     tiny_doc["adapt"] = {"compare_unrefined": True}

@@ -12,15 +12,15 @@ import matplotlib.image as mpimg
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from pldmm.cli.app import app
+from pldmm.lake.store import Lake
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.store import Lake
-from pipelines.progress import Reporter
-from pipelines.report import COLUMNS, Cell, Value, gather, paper_tables
-from pipelines.report_render import DPI, FIG_SIZE
-from pipelines.runner import run_pipeline
-from pipelines.spec import spec_from_dict
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.engine.spec import spec_from_dict
+from pldmm.report.gather import COLUMNS, Cell, Value, gather, paper_tables
+from pldmm.report.render import DPI, FIG_SIZE
 from pldmm_offline import paper
 
 runner = CliRunner()
@@ -157,9 +157,9 @@ def test_the_page_renders_in_a_real_browser(report_dir, tmp_path):
 def test_a_cell_takes_one_value_per_seed_the_run_with_the_most_episodes(report_dir, tmp_path):
     from conftest import TINY
 
-    from pipelines.cache import plan
-    from pipelines.report import aggregate
-    from pipelines.stages import make_context, run_stage
+    from pldmm.engine.cache import plan
+    from pldmm.report.gather import aggregate
+    from pldmm.stages import make_context, run_stage
 
     lake, _ = report_dir
     shutil.copytree(lake.root, tmp_path / "lake")  # the module's lake stays as it is
@@ -185,8 +185,8 @@ def test_a_cell_takes_one_value_per_seed_the_run_with_the_most_episodes(report_d
 def test_a_run_of_one_repeat_reports_the_spread_of_its_episodes_not_zero(report_dir, tmp_path):
     from conftest import TINY
 
-    from pipelines.cache import plan
-    from pipelines.stages import make_context, run_stage
+    from pldmm.engine.cache import plan
+    from pldmm.stages import make_context, run_stage
 
     lake, _ = report_dir
     shutil.copytree(lake.root, tmp_path / "lake")

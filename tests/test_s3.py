@@ -11,13 +11,13 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 import pytest
+from pldmm.cli.app import app
+from pldmm.lake.remote import RemoteLake
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.remote import RemoteLake
-from pipelines.progress import Reporter
-from pipelines.runner import run_pipeline
-from pipelines.spec import spec_from_dict
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.engine.spec import spec_from_dict
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,7 +73,7 @@ def test_cli_verify_catches_a_damaged_object(s3_uri, tmp_path, monkeypatch):
 
 _UPLOADER = """
 import sys
-from lake.remote import RemoteLake
+from pldmm.lake.remote import RemoteLake
 lake = RemoteLake(sys.argv[1], cache_dir=sys.argv[2])
 replace = sys.argv[4] == "replace"
 with lake.lease("evals", sys.argv[3]), lake.commit("evals", sys.argv[3], {}, replace=replace) as w:

@@ -13,17 +13,17 @@ from pathlib import Path
 
 import pytest
 import torch
+from pldmm.cli.app import app
+from pldmm.lake.remote import open_lake
 from typer.testing import CliRunner
 
-from cli.app import app
-from lake.remote import open_lake
-from pipelines.progress import Reporter
-from pipelines.runner import run_pipeline
-from pipelines.spec import spec_from_dict
-from pipelines.sweep import LocalExecutor, load_sweep, run_sweep, sweep_results, units_of
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.engine.spec import spec_from_dict
+from pldmm.engine.sweep import LocalExecutor, load_sweep, run_sweep, sweep_results, units_of
 
 runner = CliRunner()
-PLDMM = [sys.executable, "-c", "from cli.app import main; main()"]
+PLDMM = [sys.executable, "-c", "from pldmm.cli.app import main; main()"]
 
 
 def write_sweep(folder: Path, base: dict, axes: str = "", extra: str = "", name: str = "t") -> Path:
@@ -271,9 +271,8 @@ def test_a_setting_axis_moves_the_preset_with_the_family(tmp_path, tiny_doc):
 
 
 def test_a_sweep_file_nested_too_deeply_is_one_line(tmp_path):
+    from pldmm.cli.app import app
     from typer.testing import CliRunner
-
-    from cli.app import app
 
     deep = tmp_path / "deep.toml"
     deep.write_text('[sweep]\nname = "deep"\n[axes]\nseed = ' + "[" * 5000 + "]" * 5000 + "\n")
@@ -283,7 +282,7 @@ def test_a_sweep_file_nested_too_deeply_is_one_line(tmp_path):
 
 
 def test_workers_take_no_more_threads_than_the_driver_is_given(monkeypatch):
-    from pipelines.sweep import threads_per_worker
+    from pldmm.engine.sweep import threads_per_worker
 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert threads_per_worker(1, cores=8) == 8 and threads_per_worker(3, cores=8) == 2

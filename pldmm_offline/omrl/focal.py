@@ -55,12 +55,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..combo import Batch
 from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
+from ..offpolicy import Batch
 from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
-from . import Resumable
+from .protocol import Resumable
 
 
 @dataclass(frozen=True)

@@ -44,12 +44,12 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from ..combo import Batch
 from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
+from ..offpolicy import Batch
 from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
-from . import Resumable
+from .protocol import Resumable
 
 Params = dict[str, torch.Tensor]
 

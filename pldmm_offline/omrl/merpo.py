@@ -31,7 +31,7 @@ is marked **choice**.
    the data; model rollouts use the predicted reward in every setting.
    This meta-model is MerPO's own: it shares no class with PLDMM's encoder/decoder
    (:mod:`pldmm_offline.model`); the ensemble is the batched
-   :class:`~pldmm_offline.baselines.ensemble.EnsembleMLP` of the other baselines.
+   :class:`~pldmm_offline.ensemble.EnsembleMLP` of the other baselines.
 
 2. **RAC** (meta-Regularized model-based Actor-Critic), the within-task policy optimization,
    for every task :math:`n` at once (policies and critics batched over tasks,
@@ -99,13 +99,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..baselines.ensemble import EnsembleMLP
-from ..combo import Actor, Batch, COMBOConfig, TwinQ, conservative_lse
 from ..device import generator_on
+from ..ensemble import EnsembleMLP
 from ..model import mlp
 from ..numerics import check_losses
+from ..offpolicy import Actor, Batch, TwinQ, conservative_lse
 from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
-from . import Resumable
+from .protocol import Resumable
 
 
 @dataclass(frozen=True)
@@ -195,11 +195,6 @@ class MerPOConfig(RangedConfig):
                 f"rollout_batch {self.rollout_batch} exceeds model_buffer {self.model_buffer}"
             )
 
-    def networks(self) -> COMBOConfig:
-        """The sizes of COMBO's networks that RAC's actors and critics reuse."""
-        return COMBOConfig(hidden=self.hidden, layers=self.layers)
-
-
 # ----- data ---------------------------------------------------------------------------------
 class TaskBuffer:
     """Transitions of T tasks in (T, capacity, ·) columns: per-task FIFO writes of any number
@@ -276,7 +271,7 @@ def _stats(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 BETA_NLL = 0.5  # choice: Seitzer et al.'s recommended beta
 
 
-class MetaModel(nn.Module):
+class TaskDynamics(nn.Module):
     """Context encoder, Gaussian ensemble on (s, a, z) -> (s' - s, r) and termination of s'."""
 
     obs_mean: torch.Tensor  # normalization buffers (the training data's statistics)
@@ -368,7 +363,7 @@ class MetaModel(nn.Module):
 
 
 def fit_meta_model(
-    model: MetaModel, tasks: TaskBuffer, cfg: MerPOConfig, generator: torch.Generator
+    model: TaskDynamics, tasks: TaskBuffer, cfg: MerPOConfig, generator: torch.Generator
 ) -> list[float]:
     """Train the encoder, the ensemble and the termination classifier together on every
     training task (module docstring, 1.); returns the losses."""
@@ -394,7 +389,7 @@ def fit_meta_model(
     return losses
 
 
-def infer_latent(model: MetaModel, context: Batch, cfg: MerPOConfig) -> torch.Tensor:
+def infer_latent(model: TaskDynamics, context: Batch, cfg: MerPOConfig) -> torch.Tensor:
     """A task's representation (Z,) from its transitions: the encoder's mean embedding, then
     ``latent_steps`` Adam steps on z alone minimizing the model's NLL of the transitions."""
     with torch.no_grad():
@@ -438,7 +433,7 @@ def fit_behaviour(data: TaskBuffer, cfg: MerPOConfig, generator: torch.Generator
     s, a = data.columns["obs"].shape[-1], data.columns["action"].shape[-1]
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        policy = Actor(s, a, cfg.networks(), members=t)
+        policy = Actor(s, a, cfg.hidden, cfg.layers, members=t)
     policy.to(data.size.device)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.bc_lr)
     for step in range(cfg.bc_steps):
@@ -457,7 +452,7 @@ class RAC:
 
     def __init__(
         self,
-        model: MetaModel,
+        model: TaskDynamics,
         z: torch.Tensor,  # (T, Z)
         real: TaskBuffer,
         behaviour: Actor,
@@ -473,8 +468,8 @@ class RAC:
         device = z.device
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed + 1)
-            self.actor = Actor(s, a, cfg.networks(), members=t)
-            self.critic = TwinQ(s, a, cfg.networks(), members=t)
+            self.actor = Actor(s, a, cfg.hidden, cfg.layers, members=t)
+            self.critic = TwinQ(s, a, cfg.hidden, cfg.layers, members=t)
         if critic is not None:
             self.critic.load_state_dict({k: v.expand(t, *v.shape[1:]) for k, v in critic.items()})
         self.actor.load_state_dict(
@@ -597,8 +592,8 @@ class MerPO(Resumable):
         pooled = Batch(*(torch.cat([getattr(b, f) for b in tasks]) for f in Batch._fields))
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
-            self.model = MetaModel(pooled, cfg)
-            self.meta = Actor(s, a, cfg.networks(), members=1)
+            self.model = TaskDynamics(pooled, cfg)
+            self.meta = Actor(s, a, cfg.hidden, cfg.layers, members=1)
         self.model.to(self.device)
         self.meta.to(self.device)
         self.meta_opt = torch.optim.Adam(self.meta.parameters(), lr=cfg.meta_lr)

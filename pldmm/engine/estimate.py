@@ -1,0 +1,243 @@
+"""What a pipeline's missing stages will cost, from what this lake has already measured.
+
+Every committed artifact records its stage's wall and CPU seconds in its manifest (``timing``).
+A stage's cost is modelled as ``work × seconds-per-work``, where *work* is a proxy that grows
+linearly with the stage's budget (:func:`work_of`: environment steps for behavior and collect,
+gradient steps × batch rows × decoder width² for training, model rows planned for evaluate,
+…) and *seconds-per-work* is learned from the lake: the median over committed artifacts of the
+same stage and family, else of the same stage, else :data:`DEFAULT_RATES`, measured on the
+reference machine (2 cores, CPU torch), in CPU seconds of one thread (a manifest's
+``cpu_seconds``, else its wall ``seconds``). A ``partial`` timing (a stage resumed from its
+scratch state, or fed by shelved units) is not a whole stage's and teaches no rate; artifacts
+from before that flag existed carry none, so a resumed one among them can still mislead (the
+CartPole paper run's train artifact holds 354 s for its last 20k of 2e5 steps). An estimate
+is a forecast, not a promise: it is only as good as the artifacts it learned from, and says
+which it used.
+"""
+
+from __future__ import annotations
+
+import statistics
+from dataclasses import dataclass
+
+from pldmm.engine.cache import OMRL_CODES
+from pldmm.engine.spec import PipelineSpec
+from pldmm_offline.families import get_family
+
+# CPU seconds (one thread) per unit of work on the reference machine (2 cores, torch 2.13 CPU),
+# used only while the lake holds no timed artifact of the stage. Each is derived from a
+# measurement recorded in docs/results.md ("The cost of the paper in advance", where the
+# command is named; `OMP_NUM_THREADS=1 pldmm bench ... --json`, CPU seconds of the process):
+DEFAULT_RATES = {
+    "behavior": 2.1e-3,  # SB3 per env step: DQN 120k steps in 253 s (bench behavior)
+    "collect": 1.2e-4,  # per env step: 8193 collect steps/s (bench collect, HalfCheetah)
+    "train": 3.5e-9,  # per step × batch row × width²: HalfCheetah Table 7, 2e5 steps in ~2 h
+    "oracle": 1.7e-9,  # the oracle decodes once per target: 2737 s for the same budget
+    "adapt": 0.3,  # per test task
+    # per member row × decoder depth × width² (evaluate_parts): CEM 0.76 CPU-s per action
+    # (halfcheetah_mass, 150k member rows × 4 × 200²: 3.2e-11) and random shooting 0.77
+    # (cartpole_force, 250k × 2 × 200²: 3.8e-11), `bench plan --setting S`
+    "evaluate": 3.5e-11,
+    "ppo": 5.5e-4,  # per PPO timestep in the model: 1823 steps per CPU-s (bench ppo, HalfCheetah)
+    # per gradient step with its share of the rollouts: 8.1 updates per CPU-s and a 50k-state
+    # rollout round every 1000 updates (~10 CPU-s; bench combo, HalfCheetah)
+    "combo": 0.13,
+    # per step × training task × batch row: 2.0 and 1.65 steps per CPU-s on Cheetah-Vel's 20
+    # tasks × 256 rows (bench omrl --method focal|macaw)
+    "focal": 9.8e-5,
+    "macaw": 1.2e-4,
+    # MerPO: 0.19 meta steps per CPU-s on the same data (each runs 10 RAC steps on every task;
+    # bench omrl --method merpo --steps 5); its model and BC pretraining are not counted
+    "merpo": 1.0e-3,
+}
+_CONTINUOUS: dict[str, bool] = {}
+
+
+def _continuous(family: str) -> bool:
+    """Whether a family plans with CEM (its iterations multiply the planning cost)."""
+    if family not in _CONTINUOUS:
+        fam = get_family(family)
+        env = fam.env(fam.nominal)
+        _CONTINUOUS[family] = not hasattr(env.action_space, "n")
+        env.close()
+    return _CONTINUOUS[family]
+
+
+def _tasks(spec: PipelineSpec) -> tuple[int, int]:
+    """Training and test tasks: the pipeline's [tasks] table, else the family's split."""
+    if spec.tasks is not None:
+        return len(spec.tasks.train), len(spec.tasks.test)
+    fam = get_family(spec.family)
+    return len(fam.train_tasks), len(fam.test_tasks)
+
+
+def work_of(stage: str, spec: PipelineSpec) -> float:
+    """A budget proxy that a stage's run time is roughly proportional to."""
+    fam = get_family(spec.family)
+    n_train, n_test = _tasks(spec)
+    base = _base(stage)  # train:CODE, adapt:CODE, collect:CODE of [baselines]
+    if stage == "behavior":
+        return float(spec.behavior.timesteps)
+    if base == "collect":
+        c = spec.collect
+        steps = (n_train * c.train_trajectories + n_test * c.test_trajectories) * (
+            fam.max_episode_steps
+        )
+        if c.mode == "replay":  # a policy trained per task first
+            steps += (n_train + n_test) * spec.behavior.timesteps
+        return float(steps)
+    if base in ("train", "oracle"):
+        run = spec.model_stage(stage)
+        width = getattr(run.model, "decoder_width", 200)
+        return float(run.train.steps * run.train.batch_size * width * width)
+    if base == "adapt":
+        return float(n_test)
+    if stage == "evaluate":
+        return sum(evaluate_parts(spec).values())
+    if stage == "ppo" and spec.ppo is not None:
+        return float(n_test * spec.ppo.repeats * spec.ppo.timesteps)
+    if stage == "combo" and spec.combo is not None:
+        return float(n_test * spec.combo.steps)
+    if stage in OMRL_CODES and getattr(spec, stage) is not None:
+        cfg = getattr(spec, stage)  # a step draws a batch from every training task
+        return float(cfg.steps * n_train * cfg.batch_size)
+    return 0.0
+
+
+def evaluate_parts(spec: PipelineSpec) -> dict[str, float]:
+    """``evaluate``'s work by what it evaluates, in model rows (one member's prediction for
+    one row) times the decoder's depth × width² (a row's matmul FLOPs, up to a constant):
+    §5.3's open-loop rollouts of every model it scores (``prediction_error``) and §5.4's
+    planning of each model that plans: PLDMM (``mpc``, K members), the oracle
+    (``mpc:oracle``, one member), each ``[baselines]`` method (``mpc:CODE``, counted at K
+    members and PLDMM's decoder: their networks vary) and the ceiling (``ceiling``, the true
+    dynamics: counted as one member, an upper bound, since it runs no network). A planned
+    action costs candidates × horizon (× iterations for CEM) rows per member, every episode
+    running to its limit."""
+    fam = get_family(spec.family)
+    _, n_test = _tasks(spec)
+    e, k = spec.evaluate, spec.collect.test_trajectories
+    horizon = e.max_episode_steps or fam.max_episode_steps
+    codes = spec.baseline_codes() if spec.baselines is not None else []
+    oracle = spec.oracle is not None
+    scored = k * (1 + len(codes)) + oracle  # members rolled out open-loop per step
+    size = spec.model.decoder_depth * spec.model.decoder_width**2
+    parts = {"prediction_error": float(n_test * e.prediction_repeats * horizon * scored * size)}
+    if e.mpc_episodes:
+        cem = _continuous(spec.family)  # CEM's iterations; random shooting has none
+        candidates = e.candidates or (200 if cem else 1000)  # 0: the planner's default
+        lookahead = e.horizon or (30 if cem else 50)
+        per_action = candidates * lookahead * (max(1, e.iterations) if cem else 1)
+        per_member = float(n_test * e.mpc_episodes * e.mpc_repeats * horizon * per_action * size)
+        parts["mpc"] = per_member * k
+        if spec.oracle is not None and spec.oracle.mpc:
+            parts["mpc:oracle"] = per_member
+        if spec.baselines is not None and spec.baselines.mpc:
+            parts |= {f"mpc:{code}": per_member * k for code in codes}
+        if e.ceiling:
+            parts["ceiling"] = per_member
+    return parts
+
+
+METHODS = {  # the stage (or evaluate's part) -> the method whose cost it is
+    "behavior": "data",
+    "collect": "data",
+    "train": "PLDMM train",
+    "adapt": "PLDMM train",
+    "oracle": "oracle",
+    "mpc:oracle": "oracle",
+    "prediction_error": "§5.3",
+    "mpc": "MPC (§5.4)",
+    "ceiling": "MPC (§5.4)",
+    "ppo": "PPO",
+    "combo": "COMBO",
+    "focal": "FOCAL/MACAW",
+    "macaw": "FOCAL/MACAW",
+    "merpo": "MerPO",
+}
+
+
+def method_of(part: str) -> str:
+    """The method column of a stage or an evaluate part: ``train:CODE``, ``adapt:CODE`` and
+    ``mpc:CODE`` of a [baselines] method are "baselines", ``collect:CODE`` is "data"."""
+    if part in METHODS:
+        return METHODS[part]
+    base = _base(part)
+    return "data" if base == "collect" else "baselines"
+
+
+def cost_by_method(plan: dict, group_out: tuple[str, ...] = ("seed",)) -> list[dict]:
+    """A ``sweep plan`` document's missing CPU seconds summed per method, for each group of
+    cells that differ only in the axes ``group_out`` (the seeds: one paper-budget run is
+    every seed of a setting and data quality). A unit shared by several cells is counted once
+    (behavior and collect serve all seeds); evaluate is split over its parts in proportion
+    to their work (:func:`evaluate_parts`, ``parts`` of the plan's evaluate entries)."""
+    groups: dict[str, dict] = {}
+    seen: set[str] = set()
+    for cell in plan["cells"]:
+        values = {k: v for k, v in cell["values"].items() if k not in group_out}
+        name = ",".join(f"{k}={v}" for k, v in values.items()) or plan["sweep"]
+        row = groups.setdefault(name, {"group": name, "values": values, "cpu_s": {}})
+        for stage, entry in cell["stages"].items():
+            if "estimate_s" not in entry or entry["key"] in seen:
+                continue
+            seen.add(entry["key"])
+            shares = entry.get("parts") or {stage: 1.0}
+            total = sum(shares.values()) or 1.0
+            for part, work in shares.items():
+                method = method_of(part)
+                row["cpu_s"][method] = (
+                    row["cpu_s"].get(method, 0.0) + entry["estimate_s"] * work / total
+                )
+    return list(groups.values())
+
+
+def _base(stage: str) -> str:
+    return stage.partition(":")[0]
+
+
+@dataclass(frozen=True)
+class Estimate:
+    stage: str
+    seconds: float
+    source: str  # "lake:<family>" | "lake" | "default": where the rate came from
+
+
+class RateBook:
+    """Seconds per unit of work, learned from the timings in a lake's manifests."""
+
+    def __init__(self, samples: list[tuple[str, str, float]]) -> None:
+        # (stage, family, seconds per work)
+        self.samples = samples
+
+    @classmethod
+    def from_lake(cls, lake, units: dict[str, tuple[str, str, PipelineSpec]]) -> RateBook:
+        """Rates from the committed artifacts of ``units`` (key -> (stage, kind, spec)) that
+        carry a timing (artifacts of other pipelines have no spec to size their work by)."""
+        samples = []
+        for key, (stage, kind, spec) in units.items():
+            if not lake.exists(kind, key):
+                continue
+            timing = lake.get(kind, key).manifest.get("timing") or {}
+            if timing.get("partial"):  # resumed, or fed by shelved units: not the whole work
+                continue
+            # CPU seconds where the manifest has them (a loaded machine stretches wall time)
+            seconds = timing.get("cpu_seconds") or timing.get("seconds")
+            work = work_of(stage, spec)
+            if seconds and work > 0:
+                samples.append((_base(stage), spec.family, float(seconds) / work))
+        return cls(samples)
+
+    def rate(self, stage: str, family: str) -> tuple[float, str]:
+        stage = _base(stage)
+        same = [r for s, f, r in self.samples if s == stage and f == family]
+        if same:
+            return statistics.median(same), f"lake:{family}"
+        any_family = [r for s, _, r in self.samples if s == stage]
+        if any_family:
+            return statistics.median(any_family), "lake"
+        return DEFAULT_RATES.get(stage, 0.0), "default"
+
+    def estimate(self, stage: str, spec: PipelineSpec) -> Estimate:
+        rate, source = self.rate(stage, spec.family)
+        return Estimate(stage, rate * work_of(stage, spec), source)

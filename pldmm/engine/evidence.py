@@ -1,0 +1,73 @@
+"""What to publish and restore: the artifacts that pipeline files, sweep files or keys name.
+
+``pldmm lake publish`` and ``pldmm lake restore`` (:mod:`pldmm.lake.publish` does the copying)
+take targets of three kinds: an artifact key (or a unique prefix of one), a pipeline file, or a
+sweep file. A file names every stage key it plans (:func:`pldmm.engine.cache.plan`; a sweep,
+every cell's), and of those the artifacts the lake holds are taken;
+:func:`pldmm.lake.publish.closure` adds everything upstream. A stage of a file that has not run
+yet is simply not there: publishing a sweep in the middle of its run publishes what finished.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pldmm.engine.cache import StageKey, plan
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.spec import load_spec
+from pldmm.engine.sweep import load_sweep
+from pldmm.lake.errors import MissingArtifactError
+from pldmm.lake.publish import Copied, PublishRule, publish, restore
+from pldmm.lake.store import Artifact, Lake
+
+
+def is_sweep_file(path: Path) -> bool:
+    """Whether ``path`` is a sweep file (it has a ``[sweep]`` table), else a pipeline file."""
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise PipelineError(f"cannot read {str(path)!r}: {e}") from None
+    return text.lstrip().startswith("[sweep]") or "\n[sweep]" in text
+
+
+def planned_keys(path: Path) -> list[dict[str, StageKey]]:
+    """The stage keys of a pipeline file, or of every cell of a sweep file."""
+    if is_sweep_file(path):
+        return [c.keys for c in load_sweep(path).cells]
+    return [plan(load_spec(path))]
+
+
+def resolve(lake: Lake, targets: list[str]) -> list[Artifact]:
+    """The artifacts of ``lake`` that ``targets`` name (module doc), each once, in order."""
+    if not targets:
+        raise PipelineError("name what to publish: artifact keys, pipeline files or sweep files")
+    out: dict[str, Artifact] = {}
+    for t in targets:
+        path = Path(t)
+        if t.endswith(".toml") or path.is_file():
+            if not path.is_file():
+                raise PipelineError(f"{t!r}: no such pipeline or sweep file")
+            for keys in planned_keys(path):
+                for k in keys.values():
+                    if lake.exists(k.kind, k.key):
+                        out.setdefault(f"{k.kind}/{k.key}", lake.get(k.kind, k.key))
+            continue
+        try:
+            a = lake.find(t)
+        except MissingArtifactError:
+            raise PipelineError(f"{t!r}: no artifact with that key in {lake.root}") from None
+        out.setdefault(f"{a.kind}/{a.key}", a)
+    return list(out.values())
+
+
+def publish_targets(
+    src: Lake, dst: Lake, targets: list[str], rule: PublishRule | None = None
+) -> list[Copied]:
+    """Publish what ``targets`` name in ``src`` (and everything upstream) into ``dst``."""
+    return publish(src, dst, resolve(src, targets), rule)
+
+
+def restore_targets(src: Lake, dst: Lake, targets: list[str]) -> list[Copied]:
+    """Restore the complete artifacts of the published ``src`` that ``targets`` name (all of
+    them when none are named) into the working lake ``dst``."""
+    return restore(src, dst, resolve(src, targets) if targets else None)

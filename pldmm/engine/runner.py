@@ -1,0 +1,129 @@
+"""Run a whole pipeline: every stage in order, reusing cached artifacts."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from pldmm.engine.cache import OMRL_CODES, StageKey
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.progress import Reporter
+from pldmm.engine.spec import PipelineSpec
+from pldmm.lake.store import Lake
+from pldmm.stages import StageOutcome, check_stage, make_context, run_stage
+
+
+@dataclass(frozen=True)
+class RunResult:
+    stages: dict[str, StageOutcome]
+    results: list[dict]  # one row per test task (from the evaluate artifact)
+
+    def to_json(self) -> dict:
+        """The ``pldmm run --json`` document."""
+        return {
+            "stages": {
+                s.stage: {"key": s.key, "cached": s.cached, "seconds": round(s.seconds, 3)}
+                for s in self.stages.values()
+            },
+            "results": [
+                {
+                    "param": r["param"],
+                    "params": r["params"],
+                    "in_range": r["in_range"],
+                    "prediction_error": r["prediction_error"],
+                    "prediction_error_per_step": r["prediction_error_per_step"],
+                    **{
+                        f: r[f]
+                        for f in (
+                            "mpc_return",
+                            "ceiling_return",
+                            "unrefined",
+                            "oracle",
+                            "baselines",
+                            "ppo_return",
+                            "combo_return",
+                            "combo_curve",
+                            "drift",
+                        )
+                        if f in r
+                    },
+                }
+                for r in self.results
+            ],
+        }
+
+
+def upstream_closure(keys: dict[str, StageKey], stage: str) -> list[str]:
+    """``stage`` and every stage it reads, transitively, in ``keys``' (upstream-first) order."""
+    need, todo = {stage}, [stage]
+    while todo:
+        for up in keys[todo.pop()].inputs["upstream"]:
+            if up not in need:
+                need.add(up)
+                todo.append(up)
+    return [s for s in keys if s in need]
+
+
+def run_pipeline(
+    spec: PipelineSpec,
+    lake: Lake,
+    force: Iterable[str] = (),
+    reporter: Reporter | None = None,
+    until: str | None = None,
+) -> RunResult:
+    """Run every stage of ``spec`` in order; stages named in ``force`` are redone. With
+    ``until``, only that stage and what it reads run (``pldmm run --until evaluate`` leaves
+    the policy stages out of a long batch job)."""
+    forced = {check_stage(s) for s in force}
+    ctx = make_context(lake, spec, reporter or Reporter())
+    if until is not None:
+        if check_stage(until) not in ctx.keys:
+            raise PipelineError(
+                f"--until {until}: this pipeline has no such stage "
+                f"(its stages: {', '.join(ctx.keys)})"
+            )
+    stages = list(ctx.keys) if until is None else upstream_closure(ctx.keys, until)
+    outcomes = {}
+    for stage in stages:  # upstream first
+        outcomes[stage] = run_stage(ctx, stage, force=stage in forced)
+        o = outcomes[stage]
+        ctx.reporter.log(
+            f"[{stage}] {'cached' if o.cached else f'done in {o.seconds:.1f}s'} ({o.key})"
+        )
+    return RunResult(outcomes, collect_results(lake, {s: ctx.keys[s] for s in stages}))
+
+
+def collect_results(lake: Lake, keys: dict[str, StageKey]) -> list[dict]:
+    """One row per test task from a pipeline's committed evaluate artifact, with each policy
+    stage's return in the true env (``ppo_return``, ``combo_return``) where it ran; none
+    when ``keys`` stop before ``evaluate``."""
+    if "evaluate" not in keys:
+        return []
+    k = keys["evaluate"]
+    results = [dict(r) for r in lake.get(k.kind, k.key).metrics["results"]]
+    for stage in ("ppo", "combo"):
+        if stage in keys:
+            k = keys[stage]
+            field = f"{stage}_return"
+            rows = {r["task_id"]: r for r in lake.get(k.kind, k.key).metrics["results"]}
+            for r in results:
+                got = rows[r["task_id"]]
+                r[field] = got[field]
+                if f"{stage}_curve" in got:
+                    r[f"{stage}_curve"] = got[f"{stage}_curve"]
+    if "drift" in keys:  # the episodes that drift, for the tasks they start from
+        k = keys["drift"]
+        rows = {r["task_id"]: r for r in lake.get(k.kind, k.key).metrics["results"]}
+        for r in results:
+            if r["task_id"] in rows:
+                r["drift"] = rows[r["task_id"]]["drift"]
+    for code in OMRL_CODES:  # offline meta-RL baselines: rows' "baselines" by code
+        if code in keys:
+            k = keys[code]
+            rows = {r["task_id"]: r for r in lake.get(k.kind, k.key).metrics["results"]}
+            for r in results:
+                got = rows[r["task_id"]]
+                r.setdefault("baselines", {})[code] = {
+                    f: got[f] for f in ("policy_return", "zero_shot_return", "curve")
+                }
+    return results

@@ -1,0 +1,636 @@
+"""Sweeps: a grid (or list) of ordinary pipelines whose stages fan out over an executor.
+
+A sweep file (``pipelines/sweeps/<name>.toml``) names a base pipeline and axes::
+
+    [sweep]
+    name = "smoke"
+    base = "../quickstart.toml"        # relative to the sweep file; may hold "{setting}"
+
+    [base]                             # optional: tables merged over the base file
+    train = {steps = 50}
+
+    [axes]                             # a grid: every combination of the values
+    setting = ["cartpole_force", "mountaincar_gravity"]
+    seed = [0, 1]
+    "collect.quality" = ["eps20", "random"]
+
+    [[grids]]                          # and/or more grids (their cells are added)
+    "model.encoder" = ["transformer", "mlp"]
+
+    [[cells]]                          # and/or an explicit list of cells
+    setting = "cartpole_length"
+    "train.steps" = 100
+
+A cell that two grids both produce is refused (name the difference in one of them).
+
+Axes:
+
+* ``setting`` picks the base file when ``base`` holds ``{setting}`` (the paper's settings
+  differ in more than the family: Table 7's models, B.1.5's behavior budgets), else it sets
+  ``[pipeline] family`` (and ``preset``, where the base names one).
+* ``seed`` is a *repeat* of the model side (§5.4 "repeated five times"): it sets the seed of
+  every model-side stage table (train, adapt, evaluate, ppo, combo, and the offline meta-RL
+  baselines' focal, macaw, merpo), never the
+  data's, so every repeat shares one behavior and one collect artifact. ``pipeline.seed``
+  varies the data too.
+* ``section.key`` sets one field of one table (``baselines.methods`` included); the pipeline
+  loader checks it like any ``--set``.
+
+A cell is an ordinary :class:`~pipelines.spec.PipelineSpec`; its stages go through the stage
+cache, so cells share every artifact whose key they share. The units of work are the distinct
+(stage, key) pairs of all cells; a unit runs once its upstream units are committed. The lake is
+the only shared state: a killed driver is rerun and does only the missing work; a unit killed in
+a worker is rerun (Ray retries it, or the next run of the driver does) and the stage's own
+resumable state (checkpoints, per-task units) picks up where it stopped.
+
+Not built here (said so in docs/scale.md): units finer than a stage (a collect stage's per-task
+units run inside their stage's unit, one after another).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import itertools
+import json
+import math
+import os
+import time
+import typing
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pldmm.engine.cache import OMRL_CODES, STAGES, StageKey, plan
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.spec import (
+    OPTIONAL_SECTIONS,
+    SECTIONS,
+    PipelineSpec,
+    find_file,
+    parse_toml,
+    spec_from_dict,
+)
+from pldmm.lake.limits import limit
+
+# the sections a repeat reseeds
+MODEL_SIDE = ("train", "adapt", "evaluate", "ppo", "combo", *OMRL_CODES)
+SWEEP_KEYS = {"name", "base"}
+
+
+# ----- sweep files ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Cell:
+    """One pipeline of a sweep: the axis values that made it and its resolved spec."""
+
+    name: str
+    values: dict
+    doc: dict  # the pipeline document (tables), what a worker rebuilds the spec from
+    spec: PipelineSpec
+
+    @property
+    def keys(self) -> dict[str, StageKey]:
+        return plan(self.spec)
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    path: Path
+    cells: tuple[Cell, ...]
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """Tables of ``over`` merged key by key over ``base`` (one level: pipeline tables)."""
+    out = copy.deepcopy(base)
+    for section, table in over.items():
+        if isinstance(table, dict) and isinstance(out.get(section), dict):
+            out[section] = {**out[section], **copy.deepcopy(table)}
+        else:
+            out[section] = copy.deepcopy(table)
+    return out
+
+
+def _read_toml(path: Path, what: str) -> dict:
+    """A sweep or base file, read by the pipelines' one TOML reader (its caps included)."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise PipelineError(f"{what} {str(path)!r} not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise PipelineError(f"cannot read {what} {str(path)!r}: {e}") from None
+    return parse_toml(text, f"{what} {str(path)!r}")
+
+
+def _seeded_sections(doc: dict) -> list[str]:
+    """The model-side tables of ``doc`` whose config has a ``seed`` field."""
+    tables = {**SECTIONS, **OPTIONAL_SECTIONS}
+    out = []
+    for s in MODEL_SIDE:
+        cls = tables.get(s)
+        if cls is None or not any(f.name == "seed" for f in dataclasses.fields(cls)):
+            continue
+        if s in SECTIONS or s in doc:  # an optional stage is reseeded only where it runs
+            out.append(s)
+    return out
+
+
+def _apply(doc: dict, axis: str, value, base_template: str | None) -> dict:
+    doc = copy.deepcopy(doc)
+    if axis == "setting":
+        if base_template is None or "{setting}" not in base_template:
+            head = doc.setdefault("pipeline", {})
+            head["family"] = value
+            if "preset" in head:  # the paper's settings follow the setting they are for
+                head["preset"] = value
+    elif axis == "seed":
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise PipelineError(f"axis seed: expected integers, got {value!r}")
+        for s in _seeded_sections(doc):
+            doc.setdefault(s, {})["seed"] = value
+    elif "." in axis:
+        section, key = axis.split(".", 1)
+        if not section or not key:
+            raise PipelineError(f"unknown axis {axis!r}: expected setting, seed or section.key")
+        table = doc.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise PipelineError(f"axis {axis!r}: [{section}] is not a table")
+        table[key] = value
+    else:
+        raise PipelineError(f"unknown axis {axis!r}: expected setting, seed or section.key")
+    return doc
+
+
+def _cell_name(values: dict) -> str:
+    return ",".join(
+        f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in values.items()
+    )
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read a sweep file (a path, or a built-in sweep's name such as ``claims``) and expand
+    it into cells; :class:`PipelineError` on bad input."""
+    path = find_file(path, "sweep")
+    doc = _read_toml(path, "sweep file")
+    unknown = sorted(set(doc) - {"sweep", "base", "axes", "grids", "cells"})
+    if unknown:
+        raise PipelineError(
+            f"sweep file has unknown tables {unknown} (known: sweep, base, axes, grids, cells)"
+        )
+    head = doc.get("sweep", {})
+    if not isinstance(head, dict) or sorted(set(head) - SWEEP_KEYS):
+        raise PipelineError(f"[sweep] takes only {sorted(SWEEP_KEYS)}")
+    name = head.get("name", path.stem)
+    template = head.get("base")
+    if template is not None and not isinstance(template, str):
+        raise PipelineError("[sweep] base must be a path (a string)")
+    inline = doc.get("base", {})
+    if not isinstance(inline, dict):
+        raise PipelineError("[base] must be a table of pipeline tables")
+
+    grids = doc.get("grids", [])
+    if not isinstance(grids, list) or not all(isinstance(g, dict) for g in grids):
+        raise PipelineError("[[grids]] must be an array of tables: axis = [values, ...]")
+    axes = doc.get("axes", {})
+    if not isinstance(axes, dict):
+        raise PipelineError("[axes] must be a table: axis = [values, ...]")
+    listed = doc.get("cells", [])
+    if not isinstance(listed, list) or not all(isinstance(c, dict) for c in listed):
+        raise PipelineError("[[cells]] must be an array of tables")
+    combos: list[dict] = []
+    count, cap = len(listed), limit("SWEEP_CELLS")
+    for grid in [*([axes] if axes else []), *grids, {}]:  # {}: the listed cells alone
+        for axis, values in grid.items():
+            if not isinstance(values, list) or not values:
+                raise PipelineError(f"axis {axis!r} must be a non-empty list of values")
+        count += math.prod(len(values) for values in grid.values()) if grid else 0
+        if count > cap:  # counted before a single cell is built
+            raise PipelineError(
+                f"sweep {str(path)!r} has {count:,} cells or more, over the cap of {cap:,} "
+                "(sweep cells; raise it with PLDMM_LIMIT_SWEEP_CELLS)"
+            )
+        if not grid:
+            continue
+        combos += [dict(zip(grid, vs)) for vs in itertools.product(*grid.values())]
+    combos += [dict(c) for c in listed]
+    if not combos:
+        raise PipelineError(
+            f"sweep {str(path)!r} has no cells: give [axes], [[grids]] or [[cells]]"
+        )
+
+    cells, seen = [], set()
+    for values in combos:
+        base_doc: dict = {}
+        if template is not None:
+            base_path = template
+            if "{setting}" in template:
+                if "setting" not in values:
+                    raise PipelineError(f"base {template!r} needs a setting axis or cell value")
+                base_path = template.replace("{setting}", str(values["setting"]))
+            base_doc = _read_toml(path.parent / base_path, "base pipeline")
+        cell_doc = _merge(base_doc, inline)
+        for axis, value in values.items():
+            cell_doc = _apply(cell_doc, axis, value, template)
+        cname = _cell_name(values)
+        if cname in seen:
+            raise PipelineError(f"sweep {str(path)!r} lists the cell {cname!r} twice")
+        seen.add(cname)
+        cell_doc.setdefault("pipeline", {}).setdefault("name", f"{name}[{cname}]")
+        try:
+            spec = spec_from_dict(copy.deepcopy(cell_doc))
+        except PipelineError as e:
+            raise PipelineError(f"cell {cname!r}: {e}") from None
+        cells.append(Cell(cname, values, cell_doc, spec))
+    return Sweep(name, path, tuple(cells))
+
+
+# ----- units of work ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class Unit:
+    """One stage of one or more cells (cells that share a key share the unit)."""
+
+    stage: str
+    key: str
+    kind: str
+    cell: int  # the first cell that needs it: the one whose spec a worker builds
+    deps: tuple[str, ...]  # keys of the upstream units
+    imported: bool = False  # an imported dataset: never built, must be in the lake
+
+
+def units_of(sweep: Sweep) -> dict[str, Unit]:
+    """The distinct (stage, key) units of every cell, upstream before downstream."""
+    units: dict[str, Unit] = {}
+    for i, cell in enumerate(sweep.cells):
+        for stage, k in cell.keys.items():
+            if k.key in units:
+                continue
+            imported = k.inputs.get("stage") == "import"
+            deps = tuple(k.inputs.get("upstream", {}).values())
+            units[k.key] = Unit(stage, k.key, k.kind, i, deps, imported)
+    return units
+
+
+@dataclass(frozen=True)
+class UnitTask:
+    """What a worker needs to run one unit: plain data, picklable for processes and Ray."""
+
+    doc: dict
+    stage: str
+    key: str
+    lake: str
+    threads: int
+    command: str = ""  # the driver's command line, for each artifact's provenance
+
+
+def run_unit(task: UnitTask) -> dict:
+    """Run one stage of one cell in this process (a worker); return its outcome.
+
+    Imports the heavy modules here, so that the driver stays light and a worker pays them once.
+    """
+    import torch
+
+    from pldmm.engine.progress import Reporter
+    from pldmm.engine.provenance import set_command
+    from pldmm.lake.remote import open_lake
+    from pldmm.stages import make_context, run_stage
+
+    torch.set_num_threads(task.threads)
+    set_command(task.command or None)
+    spec = spec_from_dict(copy.deepcopy(task.doc))
+    ctx = make_context(open_lake(task.lake), spec, Reporter(enabled=False))
+    if ctx.keys[task.stage].key != task.key:  # the driver and the worker must agree
+        raise PipelineError(
+            f"{task.stage}: the worker computes key {ctx.keys[task.stage].key}, the driver "
+            f"{task.key} (different code or library versions on the worker?)"
+        )
+    t0 = time.perf_counter()
+    o = run_stage(ctx, task.stage)
+    return {"stage": o.stage, "key": o.key, "cached": o.cached, "seconds": time.perf_counter() - t0}
+
+
+# ----- executors --------------------------------------------------------------------------
+class Executor(typing.Protocol):
+    """Runs :class:`UnitTask`s somewhere; the scheduler never waits on more than it submitted.
+
+    ``submit`` returns a handle; ``wait`` blocks until at least one submitted handle is done
+    and returns ``(handle, outcome dict | exception)`` pairs for the finished ones.
+    """
+
+    slots: int
+    threads: int
+
+    def submit(self, task: UnitTask) -> object: ...
+
+    def wait(self, handles: list) -> list[tuple[object, dict | BaseException]]: ...
+
+    def retryable(self, error: BaseException) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+def threads_per_worker(jobs: int, cores: int | None = None) -> int:
+    """Torch threads per worker so that ``jobs`` × threads ≤ cores (at least 1), and no more
+    than the driver's ``OMP_NUM_THREADS`` where it is set (``OMP_NUM_THREADS=1 pldmm sweep
+    run ...``: a background run that leaves the other cores to other work)."""
+    cores = cores or os.cpu_count() or 1
+    threads = max(1, cores // max(1, jobs))
+    try:
+        cap = int(os.environ.get("OMP_NUM_THREADS", "0"))
+    except ValueError:
+        cap = 0
+    return min(threads, cap) if cap > 0 else threads
+
+
+def _init_worker(threads: int) -> None:
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ["MKL_NUM_THREADS"] = str(threads)
+
+
+class LocalExecutor:
+    """``jobs`` worker processes on this machine (spawned, so no state leaks from the driver)."""
+
+    def __init__(self, jobs: int = 1) -> None:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        if jobs < 1:
+            raise PipelineError(f"--jobs must be >= 1, got {jobs}")
+        self.slots, self.threads = jobs, threads_per_worker(jobs)
+        self._cf, self._mp = cf, mp
+        self._pool = self._new_pool()
+
+    def _new_pool(self):
+        return self._cf.ProcessPoolExecutor(
+            self.slots,
+            mp_context=self._mp.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(self.threads,),
+        )
+
+    def submit(self, task: UnitTask):
+        return self._pool.submit(run_unit, task)
+
+    def wait(self, handles: list):
+        from concurrent.futures.process import BrokenProcessPool
+
+        done, _ = self._cf.wait(handles, return_when=self._cf.FIRST_COMPLETED)
+        out = []
+        for f in done:
+            try:
+                out.append((f, f.result()))
+            except BaseException as e:  # noqa: BLE001  (a worker's failure is data here)
+                out.append((f, e))
+        if any(isinstance(e, BrokenProcessPool) for _, e in out):
+            # a worker died (killed, out of memory): every unit in flight is lost with the
+            # pool; a fresh pool reruns them and each stage resumes from its own state
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new_pool()
+        return out
+
+    def retryable(self, error: BaseException) -> bool:
+        from concurrent.futures.process import BrokenProcessPool
+
+        return isinstance(error, BrokenProcessPool)
+
+    def close(self) -> None:
+        self._pool.shutdown(cancel_futures=True)
+
+
+class RayExecutor:
+    """Ray tasks on an existing cluster (``address``) or on a local one started here.
+
+    A unit is a Ray task with ``num_cpus = threads``; a worker that dies (killed, node lost) is
+    retried by Ray (``max_retries``); an exception raised by the stage is not retried (it would
+    fail again) and is reported as the unit's failure. Workers must see the lake: a local
+    folder only on one machine, object storage (``s3://…``) on a cluster.
+    """
+
+    def __init__(
+        self, address: str | None = None, jobs: int | None = None, max_retries: int = 3
+    ) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise PipelineError(
+                "--executor ray needs Ray: pip install 'pldmm-offline[ray]'"
+            ) from None
+        self._ray = ray
+        if not ray.is_initialized():
+            kwargs: dict = {"include_dashboard": False, "log_to_driver": False}
+            if address:
+                kwargs["address"] = address
+            else:
+                kwargs["num_cpus"] = jobs or os.cpu_count() or 1
+            # the worker processes import this project the way the driver does
+            kwargs["runtime_env"] = {"env_vars": _worker_env()}
+            ray.init(**kwargs)
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        self.slots = jobs or cpus
+        self.threads = threads_per_worker(self.slots, cpus)
+        self._remote = ray.remote(run_unit).options(
+            num_cpus=self.threads, max_retries=max_retries, retry_exceptions=False
+        )
+        self._started_here = not address
+
+    def submit(self, task: UnitTask):
+        return self._remote.remote(task)
+
+    def retryable(self, error: BaseException) -> bool:
+        return False  # Ray has already retried a lost worker max_retries times
+
+    def wait(self, handles: list):
+        ready, _ = self._ray.wait(handles, num_returns=1)
+        out = []
+        for ref in ready:
+            try:
+                out.append((ref, self._ray.get(ref)))
+            except BaseException as e:  # noqa: BLE001
+                cause = getattr(e, "cause", None)
+                out.append((ref, cause if isinstance(cause, BaseException) else e))
+        return out
+
+    def close(self) -> None:
+        if self._started_here:
+            self._ray.shutdown()
+
+
+def _worker_env() -> dict[str, str]:
+    env = {"OMP_NUM_THREADS": "1"}
+    for name in (
+        "PYTHONPATH",
+        "PLDMM_CACHE",
+        "AWS_ACCESS_KEY_ID",
+        "AWS_SECRET_ACCESS_KEY",
+        "AWS_DEFAULT_REGION",
+        "AWS_EC2_METADATA_DISABLED",
+    ):
+        if name in os.environ:
+            env[name] = os.environ[name]
+    return env
+
+
+MAX_ATTEMPTS = 3  # runs of one unit whose worker died before the sweep gives up on it
+
+
+def make_executor(name: str, jobs: int | None, address: str | None) -> Executor:
+    if name == "local":
+        return LocalExecutor(jobs or 1)
+    if name == "ray":
+        return RayExecutor(address, jobs)
+    raise PipelineError(f"unknown executor {name!r} (known: local, ray)")
+
+
+# ----- scheduling -------------------------------------------------------------------------
+@dataclass
+class SweepState:
+    """Where a sweep stands: per unit ``done``/``cached``/``failed``/``blocked``/``pending``."""
+
+    units: dict[str, Unit]
+    status: dict[str, str] = field(default_factory=dict)
+    reasons: dict[str, str] = field(default_factory=dict)  # key -> one line, for failures
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def cell_status(self, sweep: Sweep) -> list[dict]:
+        rows = []
+        for cell in sweep.cells:
+            keys = [k.key for k in cell.keys.values()]
+            states = [self.status.get(k, "pending") for k in keys]
+            if all(s in ("done", "cached") for s in states):
+                state = "done"
+            elif any(s == "failed" for s in states) or any(s == "blocked" for s in states):
+                state = "failed"
+            elif any(s == "running" for s in states):
+                state = "running"
+            else:
+                state = "pending"
+            why = next((self.reasons[k] for k in keys if k in self.reasons), None)
+            rows.append(
+                {
+                    "cell": cell.name,
+                    "state": state,
+                    "reason": why,
+                    "stages_done": sum(s in ("done", "cached") for s in states),
+                    "stages": len(states),
+                }
+            )
+        return rows
+
+
+def one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}".strip()
+
+
+def run_sweep(
+    sweep: Sweep,
+    lake,
+    lake_uri: str,
+    executor: Executor,
+    on_event: Callable[[str, Unit, SweepState], None] | None = None,
+) -> SweepState:
+    """Run every missing unit of ``sweep`` on ``executor``; return the final state.
+
+    Units whose artifact is committed count as ``cached``; a failed unit marks everything
+    downstream of it ``blocked`` and the rest of the sweep goes on.
+    """
+    from pldmm.engine.provenance import current_command
+
+    command = current_command()
+    units = units_of(sweep)
+    state = SweepState(units)
+    for key, u in units.items():
+        if lake.exists(u.kind, key):
+            state.status[key] = "cached"
+        elif u.imported:
+            state.status[key] = "failed"
+            state.reasons[key] = f"imported dataset {key} is not in the lake"
+    running: dict[object, str] = {}
+    attempts: dict[str, int] = {}
+
+    def ready(u: Unit) -> bool:
+        return all(state.status.get(d) in ("done", "cached") for d in u.deps)
+
+    def block_downstream() -> None:
+        changed = True
+        while changed:
+            changed = False
+            for key, u in units.items():
+                if key in state.status:
+                    continue
+                if any(state.status.get(d) in ("failed", "blocked") for d in u.deps):
+                    state.status[key] = "blocked"
+                    bad = next(d for d in u.deps if state.status.get(d) in ("failed", "blocked"))
+                    state.reasons[key] = state.reasons.get(bad, f"upstream {bad} failed")
+                    changed = True
+
+    block_downstream()
+    while True:
+        for key, u in units.items():  # submit what is ready, up to the executor's slots
+            if len(running) >= executor.slots:
+                break
+            if key in state.status or not ready(u):
+                continue
+            task = UnitTask(
+                sweep.cells[u.cell].doc, u.stage, key, lake_uri, executor.threads, command
+            )
+            running[executor.submit(task)] = key
+            state.status[key] = "running"
+            if on_event:
+                on_event("start", u, state)
+        if not running:
+            break
+        for handle, outcome in executor.wait(list(running)):
+            key = running.pop(handle)
+            if isinstance(outcome, BaseException) and executor.retryable(outcome):
+                attempts[key] = attempts.get(key, 1) + 1
+                if attempts[key] <= MAX_ATTEMPTS:
+                    del state.status[key]  # submitted again by the next round
+                    if on_event:
+                        on_event("retry", units[key], state)
+                    continue
+            if isinstance(outcome, BaseException):
+                state.status[key] = "failed"
+                state.reasons[key] = f"{units[key].stage}: {one_line(outcome)}"
+            else:
+                state.status[key] = "cached" if outcome["cached"] else "done"
+                state.seconds[key] = outcome["seconds"]
+            if on_event:
+                on_event(state.status[key], units[key], state)
+        block_downstream()
+    return state
+
+
+def sweep_results(sweep: Sweep, lake) -> list[dict]:
+    """Every cell's results (the evaluate artifact's rows, plus ppo/combo returns) if done."""
+    from pldmm.engine.runner import collect_results
+
+    out = []
+    for cell in sweep.cells:
+        keys = cell.keys
+        if all(lake.exists(k.kind, k.key) for k in keys.values()):
+            out.append(
+                {
+                    "cell": cell.name,
+                    "values": cell.values,
+                    "keys": {s: k.key for s, k in keys.items()},
+                    "results": collect_results(lake, keys),
+                }
+            )
+    return out
+
+
+def lake_state(sweep: Sweep, lake) -> SweepState:
+    """What the lake alone says: each unit committed (``cached``) or not (``pending``)."""
+    units = units_of(sweep)
+    state = SweepState(units)
+    for key, u in units.items():
+        state.status[key] = "cached" if lake.exists(u.kind, key) else "pending"
+    return state
+
+
+def stage_order(stage: str) -> int:
+    return STAGES.index(stage)
+
+
+def iter_missing(state: SweepState) -> Iterable[Unit]:
+    return (u for k, u in state.units.items() if state.status.get(k) not in ("done", "cached"))

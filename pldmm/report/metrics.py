@@ -1,0 +1,126 @@
+"""§5.3's readings of an evaluate artifact, next to the paper's rows (``pldmm metrics``).
+
+The evaluate stage stores every test task's per-step squared errors
+(``errors/<task>-<model>-<actions>.npz``); :func:`artifact_readings` computes every reading of
+:mod:`pldmm_offline.metrics` from them. The paper's rows come from its Tables 9-15 as a CSV
+(``setting,data,method,dynamic_index,param,mean,std``), matched by setting (the family's name),
+data quality and the test task's position (the packaged copy, :mod:`pldmm_offline.paper`, unless
+a CSV is given).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pldmm.engine.errors import PipelineError
+from pldmm.lake.errors import LakeError
+from pldmm.lake.store import Artifact, Lake
+from pldmm.lake.union import LakeSet
+from pldmm_offline import paper
+from pldmm_offline.metrics import READINGS
+
+
+def _upstream(lake: Lake | LakeSet, art: Artifact, stage: str, kind: str) -> Artifact:
+    key = art.manifest["inputs"]["upstream"][stage]
+    return lake.get(kind, key)
+
+
+def setting_of(lake: Lake | LakeSet, art: Artifact) -> tuple[str, str | None]:
+    """(family, data quality) of an evaluate artifact, from its inputs and its dataset."""
+    family = art.manifest["inputs"]["config"]["family"]
+    try:
+        adapted = _upstream(lake, art, "adapt", "adapted")
+        dataset = _upstream(lake, adapted, "collect", "datasets")
+        quality = json.loads(dataset.file("tasks.json").read_text())["provenance"]["quality"]
+    except (LakeError, KeyError, OSError, ValueError):
+        quality = None  # an imported dataset, or one no longer in the lake
+    return family, quality
+
+
+def artifact_readings(art: Artifact) -> list[dict]:
+    """Every reading of every stored error file: one entry per (task, model, actions)."""
+    if art.kind != "evals" or "results.json" not in art.manifest["files"]:
+        raise PipelineError(f"{art.kind}/{art.key} is not an evaluate artifact")
+    results = {r["task_id"]: r for r in json.loads(art.file("results.json").read_text())}
+    names = sorted(n for n in art.manifest["files"] if n.startswith("errors/"))
+    if not names:
+        raise PipelineError(
+            f"evaluate artifact {art.key} stores no per-step errors (made before evaluate "
+            "version 3): rerun `pldmm evaluate`"
+        )
+    out = []
+    for name in names:
+        task_id, model, actions = Path(name).stem.rsplit("-", 2)
+        with np.load(art.file(name)) as z:
+            sq, lengths, std = z["squared"], z["lengths"], z["obs_std"]
+            readings = {n: r.summary(sq, lengths, std).to_dict() for n, r in READINGS.items()}
+            episodes = int(len(lengths))
+        row = results.get(task_id, {})
+        out.append(
+            {
+                "task_id": task_id,
+                "param": row.get("param"),
+                "model": model,
+                "actions": actions,
+                "episodes": episodes,
+                "readings": readings,
+            }
+        )
+    return out
+
+
+def paper_rows(
+    setting: str, quality: str | None, method: str, csv_path: Path | None = None
+) -> list[dict]:
+    """The paper's prediction-error rows of (setting, data quality, method), by task index:
+    from the packaged Tables 9-15 (:mod:`pldmm_offline.paper`), or from ``csv_path``."""
+    if csv_path is None:
+        rows = list(paper.rows("prediction_error"))
+    else:
+        try:
+            with open(csv_path, newline="") as f:
+                rows = list(csv.DictReader(f))
+        except OSError as e:
+            raise PipelineError(f"cannot read the paper's table {str(csv_path)!r}: {e}") from None
+    need = {"setting", "data", "method", "dynamic_index", "param", "mean", "std"}
+    if rows and not need <= set(rows[0]):
+        raise PipelineError(f"{str(csv_path)!r} lacks the columns {sorted(need)}")
+    try:
+        return [
+            {
+                "index": int(r["dynamic_index"]),
+                "param": float(r["param"]),
+                "mean": float(r["mean"]),
+                "std": float(r["std"]),
+            }
+            for r in rows
+            if r["setting"] == setting and r["data"] == quality and r["method"] == method
+        ]
+    except ValueError as e:
+        raise PipelineError(f"{str(csv_path)!r} holds a malformed number: {e}") from None
+
+
+def fit_to_paper(entries: list[dict], paper: list[dict]) -> dict[str, dict]:
+    """Per reading, how far our test-task means lie from the paper's: the mean of
+    log10(ours / paper) over tasks (signed: > 0 means ours are larger) and of its absolute
+    value; tasks are matched by position (test-00 is the paper's dynamic index 1)."""
+    by_index = {p["index"]: p["mean"] for p in paper}
+    fits = {}
+    for name in READINGS:
+        logs = []
+        for e in entries:
+            index = int(e["task_id"].split("-")[1]) + 1
+            ours, theirs = e["readings"][name]["mean"], by_index.get(index)
+            if theirs and ours and math.isfinite(ours) and ours > 0 and theirs > 0:
+                logs.append(math.log10(ours / theirs))
+        fits[name] = {
+            "log10_ratio": float(np.mean(logs)) if logs else None,
+            "abs_log10_ratio": float(np.mean(np.abs(logs))) if logs else None,
+            "tasks": len(logs),
+        }
+    return fits
