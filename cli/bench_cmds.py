@@ -11,17 +11,14 @@ import typer
 from pldmm.lake.remote import open_lake
 
 from pldmm.bench.lake import storage_benchmark
-from pldmm.bench.method import (
+from pldmm.bench.method import box_shapes, evaluate_benchmark, mpc_benchmark, train_benchmark
+from pldmm.bench.policies import (
     behavior_benchmark,
-    box_shapes,
     collection_benchmark,
     combo_benchmark,
-    evaluate_benchmark,
-    mpc_benchmark,
     omrl_benchmark,
     policy_eval_benchmark,
     ppo_benchmark,
-    train_benchmark,
 )
 from pldmm.engine.errors import PipelineError
 from pldmm_offline.device import DeviceError, runtime_device
@@ -372,7 +369,8 @@ def bench_plan(
     from pldmm.engine.context import dataset_tasks, load_personalized
     from pldmm.engine.progress import Reporter
     from pldmm.engine.spec import load_spec, spec_from_dict
-    from pldmm.stages import make_context, planner_for
+    from pldmm.stages import make_context
+    from pldmm.stages.common import planner_for
     from pldmm_offline.adaptation import PersonalizedModel
     from pldmm_offline.evaluation import episode_returns
     from pldmm_offline.model import MetaModel

@@ -12,6 +12,7 @@ from rich.table import Table
 
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.estimate import RateBook, cost_by_method, evaluate_parts
+from pldmm.engine.executors import make_executor
 from pldmm.engine.progress import Reporter
 from pldmm.engine.sweep import (
     Sweep,
@@ -19,7 +20,6 @@ from pldmm.engine.sweep import (
     Unit,
     lake_state,
     load_sweep,
-    make_executor,
     run_sweep,
     sweep_results,
     units_of,

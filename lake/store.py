@@ -23,6 +23,11 @@ writer holds the lease): the key always has the old or the new artifact.
 
 Reading (:meth:`Lake.get`) checks the manifest (kind, key, file names) and every file's size
 and sha256, once per process for as long as the files are unchanged.
+
+One concept, one module: the local lake's artifacts (layout, commit protocol, manifests and
+their checks, listing, verify, gc). The durable steps, leases, scratch space, remote mirror and
+published copies are modules of their own; what is here is the commit protocol they all rely
+on, kept in one place so it is read whole.
 """
 
 from __future__ import annotations

@@ -36,6 +36,11 @@ before the change (its error when its latents matched the task); the recovery st
 transitions from the end of the change (the switch, or the ramp's last step) to the first such
 span's start (0: recovered at once; fewer than ``RECOVERY_SPAN`` transitions after the change
 are judged as one span).
+
+One concept, one module: dynamics that drift and the inference that follows them. The schedule
+and drifting env make the episodes; the tracked model, its latent sources and the recorder
+follow them; the metrics and the controller read what those record. Each part is small and used
+only with the others.
 """
 
 from __future__ import annotations

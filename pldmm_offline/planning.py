@@ -42,6 +42,11 @@ issue 10 item 8: NaN ranks highest in ``argmax``/``topk``).
 A family may supply a *planning bonus* (``TaskFamily.planning_bonus``): a score added to every
 candidate's return to guide the search, never part of the reported return (MountainCar's bonus
 on the highest position reached, from PerSim).
+
+One concept, one module: the paper's planners. Random shooting and CEM share the one batched
+rollout over episodes × candidates × members, its termination and non-finite handling, warm
+starts and the per-episode model gathering (:class:`EpisodeModels`); splitting them would split
+that engine.
 """
 
 from __future__ import annotations

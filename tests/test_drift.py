@@ -139,7 +139,7 @@ def test_online_latents_are_the_encoders_on_the_windows_own_transitions(tiny_doc
     assert torch.equal(fixed.latents[0], base.z)
     assert model.errors.per_episode[0] == pytest.approx(fixed.errors.per_episode[0])
     # a controller outside the framework: one batch of episodes in step, another size refused
-    from pldmm.stages import planner_for
+    from pldmm.stages.common import planner_for
     from pldmm_offline.drift import DriftError, OnlineController
     from pldmm_offline.evaluation import EvaluateConfig
 

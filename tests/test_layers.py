@@ -173,3 +173,15 @@ def test_the_shared_networks_import_no_algorithm(shared):
 def test_only_the_cli_imports_the_benchmarks():
     users = {m for m in MODULES if any(layer(i) == "bench" for i in imports(m))}
     assert {layer(m) for m in users} <= {"cli", "bench"}
+
+
+LONG = 500  # lines: past this a module is probably two concepts (DESIGN.md)
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_a_long_module_says_why_it_is_one_concept(module):
+    path = MODULES[module]
+    if len(path.read_text().splitlines()) <= LONG:
+        return
+    doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+    assert "One concept, one module:" in doc, f"{module} has over {LONG} lines: split it or say why"

@@ -17,10 +17,11 @@ from pldmm.cli.app import app
 from pldmm.lake.remote import open_lake
 from typer.testing import CliRunner
 
+from pldmm.engine.executors import LocalExecutor
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
-from pldmm.engine.sweep import LocalExecutor, load_sweep, run_sweep, sweep_results, units_of
+from pldmm.engine.sweep import load_sweep, run_sweep, sweep_results, units_of
 
 runner = CliRunner()
 PLDMM = [sys.executable, "-c", "from pldmm.cli.app import main; main()"]
@@ -282,7 +283,7 @@ def test_a_sweep_file_nested_too_deeply_is_one_line(tmp_path):
 
 
 def test_workers_take_no_more_threads_than_the_driver_is_given(monkeypatch):
-    from pldmm.engine.sweep import threads_per_worker
+    from pldmm.engine.executors import threads_per_worker
 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert threads_per_worker(1, cores=8) == 8 and threads_per_worker(3, cores=8) == 2

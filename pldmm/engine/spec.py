@@ -11,6 +11,10 @@ stage.
 (``train = [...]``, ``test = [...]``, or generated sets ``{evenly = n, low, high}`` /
 ``{sample = n, seed}``) replaces the family's train/test split
 (:mod:`pldmm_offline.families.tasks`).
+
+One concept, one module: the pipeline file's meaning, from TOML to the resolved spec (tables,
+overrides, presets, ranges, the methods it names, the built-in files). It is the one place TOML
+becomes configuration, which is why it is not split.
 """
 
 from __future__ import annotations

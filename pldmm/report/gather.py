@@ -31,6 +31,10 @@ Choices the paper leaves open, made here:
   seeds.
 * **Verdict.** *within* when |ours − paper| ≤ the paper's ± (or equal, where it prints ± 0),
   else *better* or *worse* by the metric's direction (lower error, higher return).
+
+One concept, one module: reading a lake into the report's long-form table. Each of the paper's
+tables is a few lines over the same rows, readers and verdict rule; the output formats are in
+:mod:`pldmm.report.render` and the claims rule in :mod:`pldmm.report.claims`.
 """
 
 from __future__ import annotations

@@ -5,6 +5,10 @@ the same tables in Markdown, the figures as PNG and SVG, and every number as Par
 ``DIR/report.md`` holds the tables for a README or a pull request; ``DIR/figures/`` the
 figures; ``DIR/results.parquet`` the long-form numbers (:data:`pldmm.report.gather.COLUMNS`).
 Figures are drawn with matplotlib's Agg backend (headless) and t-SNE from scikit-learn.
+
+One concept, one module: writing the report's files (the HTML page, Markdown, figures, Parquet)
+from :mod:`pldmm.report.gather`'s table; every format renders the same tables, so they share
+their helpers here.
 """
 
 from __future__ import annotations

@@ -48,7 +48,7 @@ def _summary(values: list[float | None]) -> dict[str, Any]:
 
 def _episodes(ctx: StageContext, make, params: dict, position: int, make_env) -> dict:
     """One method's episodes of one task: returns, per-episode drift metrics, cost."""
-    from pldmm.stages import planner_for
+    from pldmm.stages.common import planner_for
 
     cfg, ev, fam = ctx.spec.drift, ctx.spec.evaluate, ctx.family
     assert cfg is not None
@@ -80,7 +80,8 @@ def _episodes(ctx: StageContext, make, params: dict, position: int, make_env) ->
 
 def stage_drift(ctx: StageContext, w: ArtifactWriter) -> None:
     """The ``drift`` stage (module doc)."""
-    from pldmm.stages import WorkUnits, adapt_tasks
+    from pldmm.stages.adapt import adapt_tasks
+    from pldmm.stages.common import WorkUnits
 
     cfg, ev, fam = ctx.spec.drift, ctx.spec.evaluate, ctx.family
     assert cfg is not None

@@ -35,7 +35,7 @@ from pldmm.lake.store import Artifact, Lake
 from pldmm.lake.tensors import load_pt
 from pldmm.lake.trajectories import read_trajectories
 from pldmm.sharing import content_digest
-from pldmm.stages import planner_for
+from pldmm.stages.common import planner_for
 from pldmm.stages.policies import divergence
 from pldmm_offline.adaptation import Personalized, PersonalizedEnv, PersonalizedModel
 from pldmm_offline.data import DataError, Transitions

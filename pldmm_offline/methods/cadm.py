@@ -35,6 +35,10 @@ Departures and choices: inputs and targets are normalized with training statisti
 last of CaDM's three encoder weight decays (CaDM lists one per hidden layer); training runs a
 fixed number of Adam steps on uniformly drawn samples instead of CaDM's epochs over a growing
 online buffer (the data are offline here).
+
+One concept, one module: one baseline (its model, sampler, losses, personalized model and its
+place in the task-inference seam), as each method of :mod:`pldmm_offline.methods` is one
+module.
 """
 
 from __future__ import annotations

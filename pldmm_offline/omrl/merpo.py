@@ -85,6 +85,10 @@ step on every training task (the learning curves' x-axis counts them); ``pretrai
 meta-model and the training tasks' behaviour policies. Sizes: 3x256 networks as COMBO's, a
 5-member ensemble of 3x200 (**choice**: the PLDMM paper's model size); the stage's budgets per
 setting are in the pipeline files (``pldmm_offline/presets.py``: ``BASELINE_PRESETS["merpo"]``).
+
+One concept, one module: MerPO is one method whose parts (the task-structure meta-model, RAC's
+regularized critics and actors, meta-training and adaptation) are defined by each other and
+used nowhere else; the networks it shares with COMBO are in :mod:`pldmm_offline.offpolicy`.
 """
 
 from __future__ import annotations

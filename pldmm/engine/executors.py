@@ -1,0 +1,225 @@
+"""Where a sweep's units of work run: the :class:`Executor` protocol, worker processes on this
+machine (:class:`LocalExecutor`) and a Ray cluster (:class:`RayExecutor`); each worker runs
+:func:`run_unit` with its torch threads capped (:func:`threads_per_worker`)."""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+import typing
+from dataclasses import dataclass
+
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.spec import (
+    spec_from_dict,
+)
+
+
+@dataclass(frozen=True)
+class UnitTask:
+    """What a worker needs to run one unit: plain data, picklable for processes and Ray."""
+
+    doc: dict
+    stage: str
+    key: str
+    lake: str
+    threads: int
+    command: str = ""  # the driver's command line, for each artifact's provenance
+
+
+def run_unit(task: UnitTask) -> dict:
+    """Run one stage of one cell in this process (a worker); return its outcome.
+
+    Imports the heavy modules here, so that the driver stays light and a worker pays them once.
+    """
+    import torch
+
+    from pldmm.engine.progress import Reporter
+    from pldmm.engine.provenance import set_command
+    from pldmm.lake.remote import open_lake
+    from pldmm.stages import make_context, run_stage
+
+    torch.set_num_threads(task.threads)
+    set_command(task.command or None)
+    spec = spec_from_dict(copy.deepcopy(task.doc))
+    ctx = make_context(open_lake(task.lake), spec, Reporter(enabled=False))
+    if ctx.keys[task.stage].key != task.key:  # the driver and the worker must agree
+        raise PipelineError(
+            f"{task.stage}: the worker computes key {ctx.keys[task.stage].key}, the driver "
+            f"{task.key} (different code or library versions on the worker?)"
+        )
+    t0 = time.perf_counter()
+    o = run_stage(ctx, task.stage)
+    return {"stage": o.stage, "key": o.key, "cached": o.cached, "seconds": time.perf_counter() - t0}
+
+
+class Executor(typing.Protocol):
+    """Runs :class:`UnitTask`s somewhere; the scheduler never waits on more than it submitted.
+
+    ``submit`` returns a handle; ``wait`` blocks until at least one submitted handle is done
+    and returns ``(handle, outcome dict | exception)`` pairs for the finished ones.
+    """
+
+    slots: int
+    threads: int
+
+    def submit(self, task: UnitTask) -> object: ...
+
+    def wait(self, handles: list) -> list[tuple[object, dict | BaseException]]: ...
+
+    def retryable(self, error: BaseException) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+def threads_per_worker(jobs: int, cores: int | None = None) -> int:
+    """Torch threads per worker so that ``jobs`` × threads ≤ cores (at least 1), and no more
+    than the driver's ``OMP_NUM_THREADS`` where it is set (``OMP_NUM_THREADS=1 pldmm sweep
+    run ...``: a background run that leaves the other cores to other work)."""
+    cores = cores or os.cpu_count() or 1
+    threads = max(1, cores // max(1, jobs))
+    try:
+        cap = int(os.environ.get("OMP_NUM_THREADS", "0"))
+    except ValueError:
+        cap = 0
+    return min(threads, cap) if cap > 0 else threads
+
+
+def _init_worker(threads: int) -> None:
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ["MKL_NUM_THREADS"] = str(threads)
+
+
+class LocalExecutor:
+    """``jobs`` worker processes on this machine (spawned, so no state leaks from the driver)."""
+
+    def __init__(self, jobs: int = 1) -> None:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        if jobs < 1:
+            raise PipelineError(f"--jobs must be >= 1, got {jobs}")
+        self.slots, self.threads = jobs, threads_per_worker(jobs)
+        self._cf, self._mp = cf, mp
+        self._pool = self._new_pool()
+
+    def _new_pool(self):
+        return self._cf.ProcessPoolExecutor(
+            self.slots,
+            mp_context=self._mp.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(self.threads,),
+        )
+
+    def submit(self, task: UnitTask):
+        return self._pool.submit(run_unit, task)
+
+    def wait(self, handles: list):
+        from concurrent.futures.process import BrokenProcessPool
+
+        done, _ = self._cf.wait(handles, return_when=self._cf.FIRST_COMPLETED)
+        out = []
+        for f in done:
+            try:
+                out.append((f, f.result()))
+            except BaseException as e:  # noqa: BLE001  (a worker's failure is data here)
+                out.append((f, e))
+        if any(isinstance(e, BrokenProcessPool) for _, e in out):
+            # a worker died (killed, out of memory): every unit in flight is lost with the
+            # pool; a fresh pool reruns them and each stage resumes from its own state
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new_pool()
+        return out
+
+    def retryable(self, error: BaseException) -> bool:
+        from concurrent.futures.process import BrokenProcessPool
+
+        return isinstance(error, BrokenProcessPool)
+
+    def close(self) -> None:
+        self._pool.shutdown(cancel_futures=True)
+
+
+class RayExecutor:
+    """Ray tasks on an existing cluster (``address``) or on a local one started here.
+
+    A unit is a Ray task with ``num_cpus = threads``; a worker that dies (killed, node lost) is
+    retried by Ray (``max_retries``); an exception raised by the stage is not retried (it would
+    fail again) and is reported as the unit's failure. Workers must see the lake: a local
+    folder only on one machine, object storage (``s3://…``) on a cluster.
+    """
+
+    def __init__(
+        self, address: str | None = None, jobs: int | None = None, max_retries: int = 3
+    ) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise PipelineError(
+                "--executor ray needs Ray: pip install 'pldmm-offline[ray]'"
+            ) from None
+        self._ray = ray
+        if not ray.is_initialized():
+            kwargs: dict = {"include_dashboard": False, "log_to_driver": False}
+            if address:
+                kwargs["address"] = address
+            else:
+                kwargs["num_cpus"] = jobs or os.cpu_count() or 1
+            # the worker processes import this project the way the driver does
+            kwargs["runtime_env"] = {"env_vars": _worker_env()}
+            ray.init(**kwargs)
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        self.slots = jobs or cpus
+        self.threads = threads_per_worker(self.slots, cpus)
+        self._remote = ray.remote(run_unit).options(
+            num_cpus=self.threads, max_retries=max_retries, retry_exceptions=False
+        )
+        self._started_here = not address
+
+    def submit(self, task: UnitTask):
+        return self._remote.remote(task)
+
+    def retryable(self, error: BaseException) -> bool:
+        return False  # Ray has already retried a lost worker max_retries times
+
+    def wait(self, handles: list):
+        ready, _ = self._ray.wait(handles, num_returns=1)
+        out = []
+        for ref in ready:
+            try:
+                out.append((ref, self._ray.get(ref)))
+            except BaseException as e:  # noqa: BLE001
+                cause = getattr(e, "cause", None)
+                out.append((ref, cause if isinstance(cause, BaseException) else e))
+        return out
+
+    def close(self) -> None:
+        if self._started_here:
+            self._ray.shutdown()
+
+
+def _worker_env() -> dict[str, str]:
+    env = {"OMP_NUM_THREADS": "1"}
+    for name in (
+        "PYTHONPATH",
+        "PLDMM_CACHE",
+        "AWS_ACCESS_KEY_ID",
+        "AWS_SECRET_ACCESS_KEY",
+        "AWS_DEFAULT_REGION",
+        "AWS_EC2_METADATA_DISABLED",
+    ):
+        if name in os.environ:
+            env[name] = os.environ[name]
+    return env
+
+
+MAX_ATTEMPTS = 3  # runs of one unit whose worker died before the sweep gives up on it
+
+
+def make_executor(name: str, jobs: int | None, address: str | None) -> Executor:
+    if name == "local":
+        return LocalExecutor(jobs or 1)
+    if name == "ray":
+        return RayExecutor(address, jobs)
+    raise PipelineError(f"unknown executor {name!r} (known: local, ray)")
