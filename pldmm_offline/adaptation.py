@@ -20,7 +20,7 @@ import copy
 import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal, Protocol
+from typing import Annotated, Any, Literal, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -38,25 +38,18 @@ class AdaptConfig(RangedConfig):
     """Adaptation settings (Algorithm 2). K is the number of test trajectories collected."""
 
     member: Literal["mean", "sample"] = "mean"  # how the personalized env combines members
-    seed: int = 0  # draws the context positions
+    seed: Annotated[int, NONNEGATIVE] = 0  # draws the context positions
     # test-time refinement of the latents (:mod:`.refine`; not in the paper): Adam steps on z
     # alone over the decoder's NLL of each member's test transitions; 0 = Algorithm 2 as is
-    refine_steps: int = 0
-    refine_lr: float = 0.05  # Adam's step size on z
-    refine_prior: float = 0.3  # weight of ||z - z_encoder||^2, the pull toward the encoder
+    refine_steps: Annotated[int, NONNEGATIVE] = 0
+    refine_lr: Annotated[float, POSITIVE] = 0.05  # Adam's step size on z
+    # weight of ||z - z_encoder||^2, the pull toward the encoder
+    refine_prior: Annotated[float, NONNEGATIVE] = 0.3
     # the task-inference diagnostic refines on the first part of each test trajectory and
     # scores one-step errors on this last share of it (the stored latents use all of it)
-    refine_holdout: float = 0.5
+    refine_holdout: Annotated[float, Range(0, 1, low_open=True)] = 0.5
     # evaluate also reports the encoder's (unrefined) latents on the same episodes
     compare_unrefined: bool = False
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "seed": NONNEGATIVE,
-        "refine_steps": NONNEGATIVE,
-        "refine_lr": POSITIVE,
-        "refine_prior": NONNEGATIVE,
-        "refine_holdout": Range(0, 1, low_open=True),
-    }
 
     def __post_init__(self) -> None:
         super().__post_init__()

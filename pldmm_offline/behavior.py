@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Annotated, Any
 
 import gymnasium as gym
 import numpy as np
@@ -94,20 +94,15 @@ class BehaviorConfig(RangedConfig):
     """
 
     algo: str = "auto"  # auto | dqn | ppo | sac
-    timesteps: int = 50_000  # environment steps of online training (a cap with a target)
-    eval_episodes: int = 20  # episodes used to measure the return it reached
+    # environment steps of online training (a cap with a target)
+    timesteps: Annotated[int, COUNT] = 50_000
+    eval_episodes: Annotated[int, COUNT] = 20  # episodes used to measure the return it reached
     hyperparams: dict[str, Any] = field(default_factory=dict[str, Any])  # SB3 keyword arguments
-    seed: int = 0
-    target_return: float | None = None  # stop at the first check reaching it; keep the best
-    check_every: int = 5000  # environment steps between checks (with a target only)
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "timesteps": COUNT,
-        "eval_episodes": COUNT,
-        "seed": NONNEGATIVE,
-        "target_return": Range(),  # any finite return
-        "check_every": COUNT,
-    }
+    seed: Annotated[int, NONNEGATIVE] = 0
+    # stop at the first check reaching it; keep the best
+    target_return: Annotated[float | None, Range()] = None
+    # environment steps between checks (with a target only)
+    check_every: Annotated[int, COUNT] = 5000
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

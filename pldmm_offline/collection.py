@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import ClassVar, Literal
+from typing import Annotated, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -22,7 +22,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from .behavior import BehaviorConfig, train_behavior
 from .data import EpisodeBuilder, Transitions
 from .families import Params, TaskFamily
-from .ranges import COUNT, NONNEGATIVE, Range, RangedConfig
+from .ranges import COUNT, NONNEGATIVE, RangedConfig
 
 QUALITIES: dict[str, float] = {"pure": 0.0, "eps20": 0.2, "eps40": 0.4, "random": 1.0}
 
@@ -32,20 +32,14 @@ class CollectConfig(RangedConfig):
     """What the collect stage gathers (B.1.5)."""
 
     quality: str = "eps20"  # pure | eps20 | eps40 | random
-    train_trajectories: int = 100  # per training task; B.1.5
-    test_trajectories: int = 5  # per test task, used for adaptation (K); B.1.5
+    train_trajectories: Annotated[int, COUNT] = 100  # per training task; B.1.5
+    test_trajectories: Annotated[int, COUNT] = 5  # per test task, used for adaptation (K); B.1.5
     format: Literal["parquet", "hdf5"] = "parquet"  # storage format of the lake partitions
     # epsilon: one behavior policy (trained on the nominal task) mixed with random actions
     # (B.1.5); replay: a policy trained on each task, its training experience kept as the data,
     # a mixture of behavior policies (B.2.2)
     mode: Literal["epsilon", "replay"] = "epsilon"
-    seed: int = 0
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "train_trajectories": COUNT,
-        "test_trajectories": COUNT,
-        "seed": NONNEGATIVE,
-    }
+    seed: Annotated[int, NONNEGATIVE] = 0
 
 
 def epsilon_of(quality: str) -> float:

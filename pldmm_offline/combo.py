@@ -45,7 +45,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -59,62 +59,40 @@ from .evaluation import Policy
 from .families.base import RewardFn, TerminationFn
 from .numerics import check_losses, check_parameters
 from .offpolicy import Actor, Batch, Buffer, TwinQ, conservative_lse
-from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
+from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, RangedConfig
 
 
 @dataclass(frozen=True)
 class COMBOConfig(RangedConfig):
     """COMBO's knobs; defaults from Yu et al. (2021), HalfCheetah."""
 
-    steps: int = 100_000  # gradient steps
-    batch_size: int = 256
-    hidden: int = 256  # width of the 3-layer actor and critics
-    layers: int = 3
-    actor_lr: float = 1e-4
-    critic_lr: float = 3e-4
-    alpha_lr: float = 1e-4
-    gamma: float = 0.99
-    tau: float = 0.005  # target critic smoothing
-    beta: float = 0.5  # conservative weight
-    num_action_samples: int = 10  # per kind (uniform, policy at s, policy at s') in the LSE
-    real_ratio: float = 0.5  # f
-    rollout_length: int = 5  # h
-    rollout_batch: int = 50_000  # start states per rollout round (COMBO's code)
-    rollout_every: int = 1000  # gradient steps between rollout rounds
-    model_buffer: int = 500_000  # model transitions kept (FIFO)
+    steps: Annotated[int, COUNT] = 100_000  # gradient steps
+    batch_size: Annotated[int, COUNT] = 256
+    hidden: Annotated[int, COUNT] = 256  # width of the 3-layer actor and critics
+    layers: Annotated[int, COUNT] = 3
+    actor_lr: Annotated[float, POSITIVE] = 1e-4
+    critic_lr: Annotated[float, POSITIVE] = 3e-4
+    alpha_lr: Annotated[float, POSITIVE] = 1e-4
+    gamma: Annotated[float, FRACTION] = 0.99
+    tau: Annotated[float, FRACTION] = 0.005  # target critic smoothing
+    beta: Annotated[float, NONNEGATIVE] = 0.5  # conservative weight
+    # per kind (uniform, policy at s, policy at s') in the LSE
+    num_action_samples: Annotated[int, COUNT] = 10
+    real_ratio: Annotated[float, FRACTION] = 0.5  # f
+    rollout_length: Annotated[int, COUNT] = 5  # h
+    rollout_batch: Annotated[int, COUNT] = 50_000  # start states per rollout round (COMBO's code)
+    rollout_every: Annotated[int, COUNT] = 1000  # gradient steps between rollout rounds
+    model_buffer: Annotated[int, COUNT] = 500_000  # model transitions kept (FIFO)
     truncate: bool = False  # MOPO-style stop on disagreement / leaving the support (not COMBO)
-    max_disagreement: float = 2.0  # with truncate: member std / data std that stops a rollout
-    support_margin: float = 0.5  # with truncate: excursion beyond the data's range, in its spread
+    # with truncate: member std / data std that stops a rollout
+    max_disagreement: Annotated[float, POSITIVE] = 2.0
+    # with truncate: excursion beyond the data's range, in its spread
+    support_margin: Annotated[float, NONNEGATIVE] = 0.5
     use_train_data: bool = False
-    checkpoint_every: int = 5000
-    eval_every: int = 5000  # gradient steps between evaluations in the true env
-    eval_episodes: int = 5  # per evaluation point of the learning curve
-    seed: int = 0
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "steps": COUNT,
-        "batch_size": COUNT,
-        "hidden": COUNT,
-        "layers": COUNT,
-        "actor_lr": POSITIVE,
-        "critic_lr": POSITIVE,
-        "alpha_lr": POSITIVE,
-        "gamma": FRACTION,
-        "tau": FRACTION,
-        "beta": NONNEGATIVE,
-        "num_action_samples": COUNT,
-        "real_ratio": FRACTION,
-        "rollout_length": COUNT,
-        "rollout_batch": COUNT,
-        "rollout_every": COUNT,
-        "model_buffer": COUNT,
-        "max_disagreement": POSITIVE,
-        "support_margin": NONNEGATIVE,
-        "checkpoint_every": COUNT,
-        "eval_every": COUNT,
-        "eval_episodes": COUNT,
-        "seed": NONNEGATIVE,
-    }
+    checkpoint_every: Annotated[int, COUNT] = 5000
+    eval_every: Annotated[int, COUNT] = 5000  # gradient steps between evaluations in the true env
+    eval_episodes: Annotated[int, COUNT] = 5  # per evaluation point of the learning curve
+    seed: Annotated[int, NONNEGATIVE] = 0
 
 
 class COMBO:

@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Protocol
+from typing import Annotated, Any, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -57,7 +57,7 @@ import torch
 from .adaptation import PersonalizedModel
 from .families import TaskFamily
 from .families.base import Params
-from .ranges import COUNT, FRACTION, NONNEGATIVE, Range, RangedConfig
+from .ranges import COUNT, FRACTION, NONNEGATIVE, RangedConfig
 
 RECOVERY_SPAN = 5  # transitions averaged when deciding that the error has recovered
 RECOVERY_FACTOR = 2.0  # within this multiple of the pre-change error
@@ -113,24 +113,17 @@ class DriftConfig(RangedConfig):
     (CaDM), all on the same episodes; the planner is ``[evaluate]``'s."""
 
     to: dict[str, float] = field(default_factory=dict)  # the parameters after the change
-    at: int = 100  # the step of the change
-    ramp: int = 0  # 0: a switch; else the steps of a linear ramp from the task's values
+    at: Annotated[int, COUNT] = 100  # the step of the change
+    # 0: a switch; else the steps of a linear ramp from the task's values
+    ramp: Annotated[int, NONNEGATIVE] = 0
     tasks: list[str] = field(default_factory=list)  # test task ids to start from; []: all
-    episodes: int = 4  # per task and method
-    window: int = 0  # online: transitions kept per episode; 0: the encoder's context length L
-    every: int = 1  # online: re-infer every this many steps
-    prior: float = 0.0  # online: weight of the fixed latents in each member's latent
-    seed: int = 0
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "at": COUNT,
-        "ramp": NONNEGATIVE,
-        "episodes": COUNT,
-        "window": NONNEGATIVE,
-        "every": COUNT,
-        "prior": FRACTION,
-        "seed": NONNEGATIVE,
-    }
+    episodes: Annotated[int, COUNT] = 4  # per task and method
+    # online: transitions kept per episode; 0: the encoder's context length L
+    window: Annotated[int, NONNEGATIVE] = 0
+    every: Annotated[int, COUNT] = 1  # online: re-infer every this many steps
+    # online: weight of the fixed latents in each member's latent
+    prior: Annotated[float, FRACTION] = 0.0
+    seed: Annotated[int, NONNEGATIVE] = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()

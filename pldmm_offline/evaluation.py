@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, ClassVar, Literal, NamedTuple, Protocol, runtime_checkable
+from typing import Annotated, Any, Literal, NamedTuple, Protocol, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -18,7 +18,7 @@ import torch
 from .adaptation import Personalized
 from .families import Params, TaskFamily
 from .planning import CEMConfig, EpisodeModels
-from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
+from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, RangedConfig
 
 
 @dataclass(frozen=True)
@@ -31,40 +31,32 @@ class EvaluateConfig(RangedConfig):
     shooting, 200 × 30 with 50 elites and 5 iterations for CEM.
     """
 
-    prediction_repeats: int = 200  # §5.3: episodes per test task
+    prediction_repeats: Annotated[int, COUNT] = 200  # §5.3: episodes per test task
     behavior_errors: bool = False  # also §5.3 with the behavior policy's actions (not random)
-    mpc_episodes: int = 20  # §5.4: episodes per repeat; 0: prediction error only
-    mpc_repeats: int = 5  # §5.4
-    candidates: int = 0  # MPC candidates C (§4.3); 0: the planner's default (1000 RS, 200 CEM)
-    horizon: int = 0  # MPC horizon h; 0: the planner's default (50 RS, 30 CEM)
-    elites: int = CEMConfig.elites  # CEM only (continuous actions); PerSim's, as the rest
-    iterations: int = CEMConfig.iterations  # CEM only
-    init_std: float = CEMConfig.init_std  # CEM only: σ₀ in units of the box's half-width
-    smoothing: float = CEMConfig.smoothing  # CEM only: 0 refits to the elites outright
+    # §5.4: episodes per repeat; 0: prediction error only
+    mpc_episodes: Annotated[int, NONNEGATIVE] = 20
+    mpc_repeats: Annotated[int, COUNT] = 5  # §5.4
+    # MPC candidates C (§4.3); 0: the planner's default (1000 RS, 200 CEM)
+    candidates: Annotated[int, NONNEGATIVE] = 0
+    # MPC horizon h; 0: the planner's default (50 RS, 30 CEM)
+    horizon: Annotated[int, NONNEGATIVE] = 0
+    # CEM only (continuous actions); PerSim's, as the rest
+    elites: Annotated[int, COUNT] = CEMConfig.elites
+    iterations: Annotated[int, COUNT] = CEMConfig.iterations  # CEM only
+    # CEM only: σ₀ in units of the box's half-width
+    init_std: Annotated[float, POSITIVE] = CEMConfig.init_std
+    # CEM only: 0 refits to the elites outright
+    smoothing: Annotated[float, FRACTION] = CEMConfig.smoothing
     warm_start: bool = True  # the previous plan, shifted, seeds the next (PerSim; both planners)
     ceiling: bool = False  # also plan with the family's true dynamics (``ceiling_return``)
     planning_precision: Literal["fp32", "bf16"] = "fp32"  # the planner's decoder copy
-    max_episode_steps: int = 0  # 0: the family's horizon; quick pipelines may shorten it
-    seed: int = 0
+    # 0: the family's horizon; quick pipelines may shorten it
+    max_episode_steps: Annotated[int, NONNEGATIVE] = 0
+    seed: Annotated[int, NONNEGATIVE] = 0
     # §5.4 (task, repeat) units planned in one batch, committed when the batch ends; 0: all the
     # missing ones at once. An execution setting (what a kill loses, how wide the matmuls are),
     # not part of any key: each unit's episodes are drawn from its own seeds either way
-    batch_units: int = 5
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "batch_units": NONNEGATIVE,
-        "prediction_repeats": COUNT,
-        "mpc_episodes": NONNEGATIVE,
-        "mpc_repeats": COUNT,
-        "candidates": NONNEGATIVE,  # 0: the planner's default
-        "horizon": NONNEGATIVE,
-        "elites": COUNT,
-        "iterations": COUNT,
-        "init_std": POSITIVE,
-        "smoothing": FRACTION,
-        "max_episode_steps": NONNEGATIVE,
-        "seed": NONNEGATIVE,
-    }
+    batch_units: Annotated[int, NONNEGATIVE] = 5
 
     def to_dict(self) -> dict[str, Any]:
         """The fields that decide the results (what keys hash): all but ``batch_units``."""

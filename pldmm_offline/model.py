@@ -15,53 +15,40 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar, Literal, NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .ranges import COUNT, NONNEGATIVE, Range, RangedConfig
+from .ranges import COUNT, NONNEGATIVE, RangedConfig
 
 
 @dataclass(frozen=True)
 class MetaModelConfig(RangedConfig):
     """Architecture and loss weights; defaults are the paper's CartPole column of Table 7."""
 
-    latent_dim: int = 20  # size of Z; Table 7 (64 for HalfCheetah/SlimHumanoid)
-    context_length: int = 5  # L, points per context; Table 7
-    num_contexts: int = 5  # N, contexts per trajectory in training; Table 7
-    beta: float = 0.4  # weight of L_meta in Eq. 2; Table 7
-    decoder_width: int = 200  # Table 7
-    decoder_depth: int = 2  # hidden layers of decoder and reward model; Table 7
-    encoder_width: int = 64  # transformer d_model; Table 7
-    encoder_heads: int = 1  # Table 7
-    encoder_layers: int = 2  # not given in the paper
-    encoder_ff_width: int = 128  # transformer feed-forward width; not given in the paper
+    latent_dim: Annotated[int, COUNT] = 20  # size of Z; Table 7 (64 for HalfCheetah/SlimHumanoid)
+    context_length: Annotated[int, COUNT] = 5  # L, points per context; Table 7
+    num_contexts: Annotated[int, COUNT] = 5  # N, contexts per trajectory in training; Table 7
+    beta: Annotated[float, NONNEGATIVE] = 0.4  # weight of L_meta in Eq. 2; Table 7
+    decoder_width: Annotated[int, COUNT] = 200  # Table 7
+    decoder_depth: Annotated[int, COUNT] = 2  # hidden layers of decoder and reward model; Table 7
+    encoder_width: Annotated[int, COUNT] = 64  # transformer d_model; Table 7
+    encoder_heads: Annotated[int, COUNT] = 1  # Table 7
+    encoder_layers: Annotated[int, COUNT] = 2  # not given in the paper
+    # transformer feed-forward width; not given in the paper
+    encoder_ff_width: Annotated[int, COUNT] = 128
     # task inference (§5.6): the code of a registered method of
     # :mod:`pldmm_offline.methods`: transformer (PLDMM), mlp (PLDMM-MLP of Table 3), onehot
     # and supervised (Table 4), oracle (the true task parameters as z)
     encoder: str = "transformer"
-    mlp_encoder_width: int = 200  # Table 3
+    mlp_encoder_width: Annotated[int, COUNT] = 200  # Table 3
     # what the latent explains (§5.1.2): "transition" (z-conditioned s', shared reward model)
     # or "reward" (context points carry r, the decoder predicts r from (z, s, a), a shared
     # model predicts s'); pipelines set it from the family
     varies: Literal["transition", "reward"] = "transition"
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "latent_dim": COUNT,
-        "context_length": COUNT,
-        "num_contexts": COUNT,
-        "beta": NONNEGATIVE,
-        "decoder_width": COUNT,
-        "decoder_depth": COUNT,
-        "encoder_width": COUNT,
-        "encoder_heads": COUNT,
-        "encoder_layers": COUNT,
-        "encoder_ff_width": COUNT,
-        "mlp_encoder_width": COUNT,
-    }
 
     def __post_init__(self) -> None:
         super().__post_init__()

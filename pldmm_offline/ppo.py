@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
+from typing import Annotated, Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -28,7 +28,7 @@ from .ensemble import member_rows, stack_mlps
 from .evaluation import Policy
 from .families import Params, TaskFamily
 from .families.base import RewardFn
-from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
+from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, RangedConfig
 from .vec_env import PersonalizedVecEnv
 
 
@@ -47,32 +47,19 @@ class PPOConfig(RangedConfig):
     times": ``repeats = 5``, ``eval_repeats = 1``, ``eval_episodes = 20``.
     """
 
-    timesteps: int = 200_000  # model steps of PPO training
-    num_envs: int = 16  # parallel model rollouts per PPO step
-    n_steps: int = 128  # rollout length per env between updates
-    batch_size: int = 256
-    n_epochs: int = 10
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
+    timesteps: Annotated[int, COUNT] = 200_000  # model steps of PPO training
+    num_envs: Annotated[int, COUNT] = 16  # parallel model rollouts per PPO step
+    n_steps: Annotated[int, COUNT] = 128  # rollout length per env between updates
+    batch_size: Annotated[int, COUNT] = 256
+    n_epochs: Annotated[int, COUNT] = 10
+    learning_rate: Annotated[float, POSITIVE] = 3e-4
+    gamma: Annotated[float, FRACTION] = 0.99
     member: Literal["mean", "sample"] = "mean"
-    eval_episodes: int = 20  # §5.4
-    eval_repeats: int = 5  # §5.4
-    repeats: int = 1  # independent PPO runs per test task; §5.4 repeats five times
-    seed: int = 0
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "timesteps": COUNT,
-        "num_envs": COUNT,
-        "n_steps": COUNT,
-        "batch_size": COUNT,
-        "n_epochs": COUNT,
-        "learning_rate": POSITIVE,
-        "gamma": FRACTION,
-        "eval_episodes": COUNT,
-        "eval_repeats": COUNT,
-        "repeats": COUNT,
-        "seed": NONNEGATIVE,
-    }
+    eval_episodes: Annotated[int, COUNT] = 20  # §5.4
+    eval_repeats: Annotated[int, COUNT] = 5  # §5.4
+    # independent PPO runs per test task; §5.4 repeats five times
+    repeats: Annotated[int, COUNT] = 1
+    seed: Annotated[int, NONNEGATIVE] = 0
 
 
 class _Curve(BaseCallback):

@@ -1,18 +1,24 @@
 """Declared ranges of config fields, checked when a config is built.
 
-Every config dataclass of a pipeline table derives from :class:`RangedConfig` and declares,
-next to its fields, the range of each numeric one in a ``RANGES`` class attribute; building it
-checks them (:func:`check_ranges`), and a value outside its range (or a NaN or infinite float)
-raises :class:`ValueError` naming the field, so a pipeline file or a ``--set`` option never
-starts work with a count of 0, a negative learning rate or a fraction above 1.
+Every config dataclass of a pipeline table derives from :class:`RangedConfig` and declares
+each numeric field's range where the field is declared, as its annotation's metadata::
+
+    steps: Annotated[int, COUNT] = 200_000
+
+Building the config checks them (:func:`check_ranges`), and a value outside its range (or a
+NaN or infinite float) raises :class:`ValueError` naming the field, so a pipeline file or a
+``--set`` option never starts work with a count of 0, a negative learning rate or a fraction
+above 1. The annotation's type is unchanged for everything else (``typing.get_type_hints``
+without ``include_extras`` sees ``int``).
 """
 
 from __future__ import annotations
 
 import math
+import typing
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any, ClassVar, cast
+from typing import Any, cast
 
 
 @dataclass(frozen=True)
@@ -46,12 +52,30 @@ POSITIVE = Range(0, low_open=True)  # rates, learning rates, clips, thresholds
 FRACTION = Range(0, 1)  # shares, discounts, smoothing factors
 
 
-class RangedConfig:
-    """The base of a pipeline table's config dataclass: its ``RANGES`` are checked when it is
-    built, and :meth:`to_dict` is what the stage keys hash (every field, unless a config says
-    otherwise). A subclass with more checks calls ``super().__post_init__()`` first."""
+_RANGES: dict[type, dict[str, Range]] = {}  # per class: its annotations are read once
 
-    RANGES: ClassVar[dict[str, Range]] = {}
+
+def ranges_of(cls: type) -> dict[str, Range]:
+    """The declared range of each field of config class ``cls`` (its annotations' metadata,
+    base classes included)."""
+    if cls in _RANGES:
+        return _RANGES[cls]
+    hints = typing.get_type_hints(cls, include_extras=True)
+    out: dict[str, Range] = {}
+    for name, hint in hints.items():
+        if typing.get_origin(hint) is typing.Annotated:
+            for m in hint.__metadata__:
+                if isinstance(m, Range):
+                    out[name] = m
+    _RANGES[cls] = out
+    return out
+
+
+class RangedConfig:
+    """The base of a pipeline table's config dataclass: its fields' declared ranges
+    (:func:`ranges_of`) are checked when it is built, and :meth:`to_dict` is what the stage keys
+    hash (every field, unless a config says otherwise). A subclass with more checks calls
+    ``super().__post_init__()`` first."""
 
     def __post_init__(self) -> None:
         check_ranges(self)
@@ -62,8 +86,8 @@ class RangedConfig:
 
 def check_ranges(cfg: Any) -> None:
     """Raise :class:`ValueError` for the first field of ``cfg`` outside its declared range
-    (``type(cfg).RANGES``), and for any float field that is NaN or infinite."""
-    check_values({f.name: getattr(cfg, f.name) for f in fields(cfg)}, type(cfg).RANGES)
+    (:func:`ranges_of`), and for any float field that is NaN or infinite."""
+    check_values({f.name: getattr(cfg, f.name) for f in fields(cfg)}, ranges_of(type(cfg)))
 
 
 def check_values(

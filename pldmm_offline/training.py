@@ -15,7 +15,7 @@ import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, ClassVar, Protocol
+from typing import Annotated, Any, Protocol
 
 import numpy as np
 import torch
@@ -24,34 +24,24 @@ from torch import nn
 from .data import DataError, Transitions
 from .model import Batch, MetaModel, MetaModelConfig
 from .numerics import check_losses, check_parameters
-from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
+from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, RangedConfig
 
 
 @dataclass(frozen=True)
 class TrainConfig(RangedConfig):
     """Optimization settings; defaults from Table 7."""
 
-    steps: int = 200_000  # gradient steps; Table 7
-    batch_size: int = 256  # target transitions per step; Table 7
-    lr: float = 3e-4  # Adam learning rate; Table 7
-    transitions_per_trajectory: int = 8  # targets sharing one trajectory's N contexts
-    checkpoint_every: int = 1000  # steps between checkpoints
-    grad_clip: float = 10.0  # global grad-norm clip; not in the paper
+    steps: Annotated[int, COUNT] = 200_000  # gradient steps; Table 7
+    batch_size: Annotated[int, COUNT] = 256  # target transitions per step; Table 7
+    lr: Annotated[float, POSITIVE] = 3e-4  # Adam learning rate; Table 7
+    # targets sharing one trajectory's N contexts
+    transitions_per_trajectory: Annotated[int, COUNT] = 8
+    checkpoint_every: Annotated[int, COUNT] = 1000  # steps between checkpoints
+    grad_clip: Annotated[float, POSITIVE] = 10.0  # global grad-norm clip; not in the paper
     # supervised encoder (Table 4): Eq. 3 pretraining steps, as a fraction of ``steps``, run
     # *before* the decoder's ``steps`` (so the decoder trains for all of them, as PLDMM's does)
-    supervised_pretrain_fraction: float = 0.5
-    seed: int = 0
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "steps": COUNT,
-        "batch_size": COUNT,
-        "lr": POSITIVE,
-        "transitions_per_trajectory": COUNT,
-        "checkpoint_every": COUNT,
-        "grad_clip": POSITIVE,
-        "supervised_pretrain_fraction": FRACTION,
-        "seed": NONNEGATIVE,
-    }
+    supervised_pretrain_fraction: Annotated[float, FRACTION] = 0.5
+    seed: Annotated[int, NONNEGATIVE] = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()

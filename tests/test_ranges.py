@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.spec import OPTIONAL_SECTIONS, SECTIONS, spec_from_dict
+from pldmm_offline.ranges import ranges_of
 
 runner = CliRunner()
 
@@ -21,7 +22,7 @@ def test_every_numeric_field_declares_its_range(section):
     hints = typing.get_type_hints(cls)
     numeric = [f.name for f in dataclasses.fields(cls) if hints[f.name] in (int, float)]
     assert numeric, section
-    missing = sorted(set(numeric) - set(getattr(cls, "RANGES", {})))
+    missing = sorted(set(numeric) - set(ranges_of(cls)))
     assert not missing, f"[{section}] fields without a declared range: {missing}"
 
 

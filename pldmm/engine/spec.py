@@ -29,7 +29,7 @@ import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Annotated, Any
 
 import gymnasium as gym
 
@@ -57,7 +57,7 @@ from pldmm_offline.omrl.registry import FOCALConfig, MACAWConfig, MerPOConfig
 from pldmm_offline.planning import CEMConfig
 from pldmm_offline.ppo import PPOConfig
 from pldmm_offline.presets import setting_preset
-from pldmm_offline.ranges import NONNEGATIVE, Range, RangedConfig
+from pldmm_offline.ranges import NONNEGATIVE, RangedConfig
 from pldmm_offline.training import TrainConfig
 
 SECTIONS: dict[str, type] = {
@@ -76,12 +76,8 @@ class OracleConfig(RangedConfig):
     the true task parameters as z (normalized) in place of the encoder's latent, under the same
     [model] and [train] settings; ``evaluate`` reports it next to PLDMM on the same episodes."""
 
-    steps: int = 0  # training steps; 0: [train].steps
+    steps: Annotated[int, NONNEGATIVE] = 0  # training steps; 0: [train].steps
     mpc: bool = True  # also plan with the oracle (MPC doubles evaluate's cost)
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "steps": NONNEGATIVE,
-    }
 
 
 @dataclass(frozen=True)
@@ -93,14 +89,9 @@ class BaselinesConfig(RangedConfig):
     the same planner, as PLDMM; result rows gain ``baselines: {CODE: {...}}``."""
 
     methods: list[str] = dataclasses.field(default_factory=list)  # registered codes
-    steps: int = 0  # training steps of each; 0: [train].steps
-    batch_size: int = 0  # training batch of each; 0: [train].batch_size
+    steps: Annotated[int, NONNEGATIVE] = 0  # training steps of each; 0: [train].steps
+    batch_size: Annotated[int, NONNEGATIVE] = 0  # training batch of each; 0: [train].batch_size
     mpc: bool = True  # also plan with each (MPC multiplies evaluate's cost)
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "steps": NONNEGATIVE,
-        "batch_size": NONNEGATIVE,
-    }
 
     def __post_init__(self) -> None:
         super().__post_init__()

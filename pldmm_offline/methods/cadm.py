@@ -45,7 +45,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
+from typing import TYPE_CHECKING, Annotated, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -64,7 +64,7 @@ from ..ensemble import (
     to_networks,
 )
 from ..presets import baseline_model
-from ..ranges import COUNT, NONNEGATIVE, Range, RangedConfig
+from ..ranges import COUNT, NONNEGATIVE, RangedConfig
 from .protocol import OwnData, TaskInfo, TaskLabels, TaskSetting
 
 if TYPE_CHECKING:
@@ -93,28 +93,17 @@ class CaDMConfig(RangedConfig):
     """
 
     probabilistic: bool = False  # Vanilla: fixed variance (MSE); PE-TS: learned variance
-    networks: int = 1  # ensemble size E (PE-TS: 5 bootstrap models, §5.2)
-    particles: int = 1  # trajectory-sampling particles in MPC (PE-TS: 20, §5.2)
-    hidden_width: int = 200  # §5.2: 4 hidden layers of 200 units, Swish
-    hidden_depth: int = 4
+    networks: Annotated[int, COUNT] = 1  # ensemble size E (PE-TS: 5 bootstrap models, §5.2)
+    particles: Annotated[int, COUNT] = 1  # trajectory-sampling particles in MPC (PE-TS: 20, §5.2)
+    hidden_width: Annotated[int, COUNT] = 200  # §5.2: 4 hidden layers of 200 units, Swish
+    hidden_depth: Annotated[int, COUNT] = 4
     context_hidden: tuple[int, ...] = (256, 128, 64)  # CaDM: context_hidden_sizes, ReLU
-    context_dim: int = 10  # CaDM: context_out_dim
-    history_length: int = 10  # H, CaDM: history_length
-    future_length: int = 10  # M, CaDM: future_length
-    back_coeff: float = 0.5  # beta, CaDM: back_coeff
+    context_dim: Annotated[int, COUNT] = 10  # CaDM: context_out_dim
+    history_length: Annotated[int, COUNT] = 10  # H, CaDM: history_length
+    future_length: Annotated[int, COUNT] = 10  # M, CaDM: future_length
+    back_coeff: Annotated[float, NONNEGATIVE] = 0.5  # beta, CaDM: back_coeff
     weight_decays: tuple[float, ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)  # CaDM, per layer
     context_weight_decays: tuple[float, ...] = (2.5e-5, 5e-5, 7.5e-5)  # CaDM, per layer
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "networks": COUNT,
-        "particles": COUNT,
-        "hidden_width": COUNT,
-        "hidden_depth": COUNT,
-        "context_dim": COUNT,
-        "history_length": COUNT,
-        "future_length": COUNT,
-        "back_coeff": NONNEGATIVE,
-    }
 
     def __post_init__(self) -> None:
         super().__post_init__()

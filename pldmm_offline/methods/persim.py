@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
+from typing import TYPE_CHECKING, Annotated, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -58,7 +58,7 @@ from ..ensemble import (
     to_networks,
 )
 from ..presets import baseline_model
-from ..ranges import COUNT, NONNEGATIVE, Range, RangedConfig
+from ..ranges import COUNT, NONNEGATIVE, RangedConfig
 from .protocol import OwnData, TaskInfo, TaskLabels, TaskSetting
 
 if TYPE_CHECKING:
@@ -84,19 +84,14 @@ class PerSimConfig(RangedConfig):
     \lambda\, T S\, \lVert u \rVert^2` with :math:`\Phi_{(t,d),r} = v_r(a_t) w_{d,r}(s_t)`.
     """
 
-    rank: int = 5  # R; PerSim README: 3 MountainCar, 5 CartPole, 15 HalfCheetah
-    simulators: int = 5  # PerSim run.py: num_simulators
+    rank: Annotated[int, COUNT] = 5  # R; PerSim README: 3 MountainCar, 5 CartPole, 15 HalfCheetah
+    simulators: Annotated[int, COUNT] = 5  # PerSim run.py: num_simulators
     state_hidden: tuple[int, ...] = (256,)  # PerSim: state_layers (CartPole, MountainCar)
     action_hidden: tuple[int, ...] = (50,)  # PerSim: action_layers (boxes only)
-    fold_in_ridge: float = 1e-4  # lambda of a test trajectory's least-squares factor (ours)
-    agents: int = 0  # N, agents of the training tensor (set from the data regime)
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "rank": COUNT,
-        "simulators": COUNT,
-        "fold_in_ridge": NONNEGATIVE,
-        "agents": NONNEGATIVE,  # 0 until the data regime sets it
-    }
+    # lambda of a test trajectory's least-squares factor (ours)
+    fold_in_ridge: Annotated[float, NONNEGATIVE] = 1e-4
+    # N, agents of the training tensor (set from the data regime)
+    agents: Annotated[int, NONNEGATIVE] = 0
 
 
 class PerSimBatch(NamedTuple):

@@ -49,7 +49,7 @@ import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Annotated, Any
 
 import torch
 import torch.nn.functional as F
@@ -59,7 +59,7 @@ from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
 from ..offpolicy import Batch
-from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
+from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, RangedConfig
 from .protocol import Resumable
 
 
@@ -67,49 +67,27 @@ from .protocol import Resumable
 class FOCALConfig(RangedConfig):
     """FOCAL's knobs (module docstring: the two losses; choices marked there)."""
 
-    latent_dim: int = 20  # FOCAL's default config: latent_size 20
-    encoder_steps: int = 2000
-    encoder_lr: float = 3e-4
-    dml_beta: float = 1.0  # weight of the negative-power term
-    dml_power: float = 1.0  # n
-    dml_eps: float = 0.1
-    contexts: int = 8  # contexts per task in an encoder step
-    context_size: int = 32  # transitions per context
-    steps: int = 10_000  # actor-critic gradient steps
-    batch_size: int = 256  # transitions per task and step
-    hidden: int = 256
-    layers: int = 3
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    alpha: float = 1.0  # behaviour-regularization weight
-    eval_every: int = 5000  # gradient steps between learning-curve points (true test envs)
-    eval_episodes: int = 5  # per point and test task
-    seed: int = 0
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "latent_dim": COUNT,
-        "encoder_steps": COUNT,
-        "encoder_lr": POSITIVE,
-        "dml_beta": NONNEGATIVE,
-        "dml_power": POSITIVE,
-        "dml_eps": POSITIVE,
-        "contexts": COUNT,
-        "context_size": COUNT,
-        "steps": COUNT,
-        "batch_size": COUNT,
-        "hidden": COUNT,
-        "layers": COUNT,
-        "actor_lr": POSITIVE,
-        "critic_lr": POSITIVE,
-        "gamma": FRACTION,
-        "tau": FRACTION,
-        "alpha": NONNEGATIVE,
-        "eval_every": COUNT,
-        "eval_episodes": COUNT,
-        "seed": NONNEGATIVE,
-    }
+    latent_dim: Annotated[int, COUNT] = 20  # FOCAL's default config: latent_size 20
+    encoder_steps: Annotated[int, COUNT] = 2000
+    encoder_lr: Annotated[float, POSITIVE] = 3e-4
+    dml_beta: Annotated[float, NONNEGATIVE] = 1.0  # weight of the negative-power term
+    dml_power: Annotated[float, POSITIVE] = 1.0  # n
+    dml_eps: Annotated[float, POSITIVE] = 0.1
+    contexts: Annotated[int, COUNT] = 8  # contexts per task in an encoder step
+    context_size: Annotated[int, COUNT] = 32  # transitions per context
+    steps: Annotated[int, COUNT] = 10_000  # actor-critic gradient steps
+    batch_size: Annotated[int, COUNT] = 256  # transitions per task and step
+    hidden: Annotated[int, COUNT] = 256
+    layers: Annotated[int, COUNT] = 3
+    actor_lr: Annotated[float, POSITIVE] = 3e-4
+    critic_lr: Annotated[float, POSITIVE] = 3e-4
+    gamma: Annotated[float, FRACTION] = 0.99
+    tau: Annotated[float, FRACTION] = 0.005
+    alpha: Annotated[float, NONNEGATIVE] = 1.0  # behaviour-regularization weight
+    # gradient steps between learning-curve points (true test envs)
+    eval_every: Annotated[int, COUNT] = 5000
+    eval_episodes: Annotated[int, COUNT] = 5  # per point and test task
+    seed: Annotated[int, NONNEGATIVE] = 0
 
 
 def _transition(b: Batch) -> torch.Tensor:

@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Annotated, Any
 
 import torch
 from torch import nn
@@ -48,7 +48,7 @@ from ..device import generator_on
 from ..model import mlp
 from ..numerics import check_losses
 from ..offpolicy import Batch
-from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, Range, RangedConfig
+from ..ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, RangedConfig
 from .protocol import Resumable
 
 Params = dict[str, torch.Tensor]
@@ -58,37 +58,21 @@ Params = dict[str, torch.Tensor]
 class MACAWConfig(RangedConfig):
     """MACAW's knobs (module docstring: the losses; choices marked there)."""
 
-    steps: int = 10_000  # outer (meta) gradient steps
-    batch_size: int = 256  # transitions per task, split into support and query halves
-    hidden: int = 256
-    layers: int = 3
-    inner_steps: int = 1
-    inner_lr: float = 1e-3
-    outer_lr: float = 1e-3
-    gamma: float = 0.99
-    temperature: float = 1.0  # T
-    max_weight: float = 20.0
-    advantage_weight: float = 0.01  # lambda
-    eval_every: int = 5000
-    eval_episodes: int = 5
-    seed: int = 0
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "steps": COUNT,
-        "batch_size": COUNT,
-        "hidden": COUNT,
-        "layers": COUNT,
-        "inner_steps": COUNT,
-        "inner_lr": POSITIVE,
-        "outer_lr": POSITIVE,
-        "gamma": FRACTION,
-        "temperature": POSITIVE,
-        "max_weight": POSITIVE,
-        "advantage_weight": NONNEGATIVE,
-        "eval_every": COUNT,
-        "eval_episodes": COUNT,
-        "seed": NONNEGATIVE,
-    }
+    steps: Annotated[int, COUNT] = 10_000  # outer (meta) gradient steps
+    # transitions per task, split into support and query halves
+    batch_size: Annotated[int, COUNT] = 256
+    hidden: Annotated[int, COUNT] = 256
+    layers: Annotated[int, COUNT] = 3
+    inner_steps: Annotated[int, COUNT] = 1
+    inner_lr: Annotated[float, POSITIVE] = 1e-3
+    outer_lr: Annotated[float, POSITIVE] = 1e-3
+    gamma: Annotated[float, FRACTION] = 0.99
+    temperature: Annotated[float, POSITIVE] = 1.0  # T
+    max_weight: Annotated[float, POSITIVE] = 20.0
+    advantage_weight: Annotated[float, NONNEGATIVE] = 0.01  # lambda
+    eval_every: Annotated[int, COUNT] = 5000
+    eval_episodes: Annotated[int, COUNT] = 5
+    seed: Annotated[int, NONNEGATIVE] = 0
 
 
 class Policy(nn.Module):

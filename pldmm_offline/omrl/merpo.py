@@ -97,7 +97,7 @@ import copy
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Annotated, Any
 
 import torch
 import torch.nn.functional as F
@@ -117,80 +117,45 @@ class MerPOConfig(RangedConfig):
     """MerPO's knobs (module docstring: the losses; choices marked there)."""
 
     # 1. the meta-model
-    latent_dim: int = 8  # z
-    members: int = 5  # ensemble size
-    model_hidden: int = 200
-    model_layers: int = 3
-    model_steps: int = 2000
-    model_lr: float = 1e-3
-    model_batch: int = 256  # target transitions per task, member and model step
-    context_size: int = 64  # transitions averaged into one task representation in training
-    latent_steps: int = 20  # gradient steps on a test task's z
-    latent_lr: float = 0.05
+    latent_dim: Annotated[int, COUNT] = 8  # z
+    members: Annotated[int, COUNT] = 5  # ensemble size
+    model_hidden: Annotated[int, COUNT] = 200
+    model_layers: Annotated[int, COUNT] = 3
+    model_steps: Annotated[int, COUNT] = 2000
+    model_lr: Annotated[float, POSITIVE] = 1e-3
+    model_batch: Annotated[int, COUNT] = 256  # target transitions per task, member and model step
+    # transitions averaged into one task representation in training
+    context_size: Annotated[int, COUNT] = 64
+    latent_steps: Annotated[int, NONNEGATIVE] = 20  # gradient steps on a test task's z
+    latent_lr: Annotated[float, POSITIVE] = 0.05
     # 2. RAC
-    steps: int = 10_000  # meta-training gradient steps (one RAC step on every training task)
-    inner_steps: int = 10  # RAC steps between meta-policy updates
-    adapt_steps: int = 2000  # RAC steps on a test task
-    bc_steps: int = 1000  # behaviour cloning steps (every task at once)
-    omega: float = 0.5  # weight of the behaviour regularizer; 1 - omega: the meta-policy's
-    reg_weight: float = 1.0  # lambda
-    batch_size: int = 256  # transitions per task and RAC step
-    hidden: int = 256
-    layers: int = 3
-    actor_lr: float = 1e-4  # COMBO's
-    critic_lr: float = 3e-4  # COMBO's
-    meta_lr: float = 3e-4
-    bc_lr: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.005
-    beta: float = 0.5  # conservative weight (COMBO's)
-    num_action_samples: int = 10
-    real_ratio: float = 0.5  # f (COMBO's)
-    rollout_length: int = 5  # h (COMBO's)
-    rollout_batch: int = 5000  # start states per task and rollout round
-    rollout_every: int = 250  # RAC steps between rollout rounds
-    model_buffer: int = 50_000  # model transitions kept per task (FIFO)
-    eval_every: int = 5000
-    eval_episodes: int = 5
-    seed: int = 0
-
-    RANGES: ClassVar[dict[str, Range]] = {
-        "latent_dim": COUNT,
-        "members": COUNT,
-        "model_hidden": COUNT,
-        "model_layers": COUNT,
-        "model_steps": COUNT,
-        "model_lr": POSITIVE,
-        "model_batch": COUNT,
-        "context_size": COUNT,
-        "latent_steps": NONNEGATIVE,
-        "latent_lr": POSITIVE,
-        "steps": COUNT,
-        "inner_steps": COUNT,
-        "adapt_steps": COUNT,
-        "bc_steps": COUNT,
-        "omega": FRACTION,
-        "reg_weight": NONNEGATIVE,
-        "batch_size": COUNT,
-        "hidden": COUNT,
-        "layers": COUNT,
-        "actor_lr": POSITIVE,
-        "critic_lr": POSITIVE,
-        "meta_lr": POSITIVE,
-        "bc_lr": POSITIVE,
-        "gamma": FRACTION,
-        "tau": FRACTION,
-        "beta": NONNEGATIVE,
-        "num_action_samples": COUNT,
-        "real_ratio": Range(0.0, 1.0, low_open=True),  # the penalty needs real data
-        "rollout_length": COUNT,
-        "rollout_batch": COUNT,
-        "rollout_every": COUNT,
-        "model_buffer": COUNT,
-        "eval_every": COUNT,
-        "eval_episodes": COUNT,
-        "seed": NONNEGATIVE,
-    }
+    # meta-training gradient steps (one RAC step on every training task)
+    steps: Annotated[int, COUNT] = 10_000
+    inner_steps: Annotated[int, COUNT] = 10  # RAC steps between meta-policy updates
+    adapt_steps: Annotated[int, COUNT] = 2000  # RAC steps on a test task
+    bc_steps: Annotated[int, COUNT] = 1000  # behaviour cloning steps (every task at once)
+    # weight of the behaviour regularizer; 1 - omega: the meta-policy's
+    omega: Annotated[float, FRACTION] = 0.5
+    reg_weight: Annotated[float, NONNEGATIVE] = 1.0  # lambda
+    batch_size: Annotated[int, COUNT] = 256  # transitions per task and RAC step
+    hidden: Annotated[int, COUNT] = 256
+    layers: Annotated[int, COUNT] = 3
+    actor_lr: Annotated[float, POSITIVE] = 1e-4  # COMBO's
+    critic_lr: Annotated[float, POSITIVE] = 3e-4  # COMBO's
+    meta_lr: Annotated[float, POSITIVE] = 3e-4
+    bc_lr: Annotated[float, POSITIVE] = 1e-3
+    gamma: Annotated[float, FRACTION] = 0.99
+    tau: Annotated[float, FRACTION] = 0.005
+    beta: Annotated[float, NONNEGATIVE] = 0.5  # conservative weight (COMBO's)
+    num_action_samples: Annotated[int, COUNT] = 10
+    real_ratio: Annotated[float, Range(0.0, 1.0, low_open=True)] = 0.5  # f (COMBO's)
+    rollout_length: Annotated[int, COUNT] = 5  # h (COMBO's)
+    rollout_batch: Annotated[int, COUNT] = 5000  # start states per task and rollout round
+    rollout_every: Annotated[int, COUNT] = 250  # RAC steps between rollout rounds
+    model_buffer: Annotated[int, COUNT] = 50_000  # model transitions kept per task (FIFO)
+    eval_every: Annotated[int, COUNT] = 5000
+    eval_episodes: Annotated[int, COUNT] = 5
+    seed: Annotated[int, NONNEGATIVE] = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
