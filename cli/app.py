@@ -7,6 +7,7 @@ stderr, nothing written to the lake). Subcommand groups live in ``lake_cmds`` an
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -101,9 +102,19 @@ def run(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document.")] = False,
     quiet: QuietOpt = False,
+    tensorboard: Annotated[
+        Path | None,
+        typer.Option(
+            "--tensorboard",
+            help="Write the training, COMBO and offline meta-RL curves as TensorBoard event "
+            "files under DIR/<pipeline>/ (as [pipeline] tensorboard = DIR).",
+        ),
+    ] = None,
 ) -> None:
     """Run every stage of PIPELINE in order, reusing cached artifacts."""
     spec = load_spec(pipeline, set_ or [])
+    if tensorboard is not None:
+        spec = dataclasses.replace(spec, tensorboard=str(tensorboard))
     for s in force or []:
         check_stage(s)
     result = run_pipeline(

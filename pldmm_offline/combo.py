@@ -53,7 +53,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .adaptation import Personalized
-from .device import generator_on
+from .device import generator_on, seeded
 from .ensemble import member_rows, stack_mlps
 from .evaluation import Policy
 from .families.base import RewardFn, TerminationFn
@@ -131,8 +131,7 @@ class COMBO:
         states = torch.cat([real.obs, real.next_obs])
         self.obs_low, self.obs_high = states.min(0).values, states.max(0).values
         self.obs_std = states.std(0).clamp_min(1e-6)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed)
+        with seeded(cfg.seed):
             self.actor = Actor(s, a, cfg.hidden, cfg.layers)
             self.critic = TwinQ(s, a, cfg.hidden, cfg.layers)
             self.target = TwinQ(s, a, cfg.hidden, cfg.layers)

@@ -12,6 +12,8 @@ silently: a device that this machine lacks is refused, with one line, before any
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -66,6 +68,16 @@ def generator_on(device: torch.device | str, seed: int) -> torch.Generator:
     used (a CUDA generator's stream differs from the CPU's, so results depend on the device,
     which the stage keys hash)."""
     return torch.Generator(device=device).manual_seed(seed)
+
+
+@contextlib.contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """Inside, the global CPU generator draws as seeded with ``seed``; outside, its state is
+    what it was (every network is initialized this way, on the CPU, then moved to its device,
+    so its initial weights do not depend on the device or on what ran before)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.random.default_generator.manual_seed(seed)
+        yield
 
 
 def to_cpu(obj: Any) -> Any:

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from .data import DataError, Transitions
+from .device import seeded
 from .model import Batch, MetaModel, MetaModelConfig
 from .numerics import check_losses, check_parameters
 from .ranges import COUNT, FRACTION, NONNEGATIVE, POSITIVE, RangedConfig
@@ -145,8 +146,7 @@ def build_model(
 
     ``encoder`` builds E_d (PLDMM's transformer by default); the methods of
     :mod:`pldmm_offline.methods` add what their latents need (label statistics, codes)."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
+    with seeded(seed):
         model = MetaModel(data.obs_dim, action_dim, data.discrete, cfg, encoder=encoder)
     model.fit_normalizers(data.obs, data.action, data.next_obs, data.reward)
     return model

@@ -10,6 +10,7 @@ import torch
 from conftest import TINY_COMBO
 from pldmm.cli.app import app
 from pldmm.cli.common import out
+from pldmm.lake.store import Lake
 from typer.testing import CliRunner
 
 runner = CliRunner()
@@ -359,11 +360,15 @@ def test_omrl_quick_runs_end_to_end_with_every_method(tmp_path):
         "merpo.rollout_batch": 8,
     }
     sets = [a for k, v in cut.items() for a in ("--set", f"{k}={v}")]
+    tb = tmp_path / "tb"
     r = runner.invoke(
-        app, ["run", str(pipe), "--lake", str(tmp_path / "lake"), "--json", "-q", *sets]
-    )
+        app,
+        ["run", str(pipe), "--lake", str(tmp_path / "lake"), "--json", "-q", *sets,
+         "--tensorboard", str(tb)],
+    )  # fmt: skip
     assert r.exit_code == 0, r.output
     rows = json.loads(r.stdout)["results"]
+    _check_event_files(tb / doc["pipeline"]["name"], rows, Lake(tmp_path / "lake"), r.stdout)
     assert len(rows) == 1 and {"focal", "macaw", "merpo"} <= set(doc)
     for row in rows:
         assert math.isfinite(row["combo_return"]["mean"])
@@ -392,3 +397,30 @@ def test_run_until_runs_only_that_stage_and_what_it_reads(tmp_path, tiny_doc):
     assert kinds == {"policies", "datasets", "models"}
     bad = runner.invoke(app, ["run", pipe, "--lake", lake, "-q", "--until", "ppo"])
     assert bad.exit_code == 2 and "no such stage" in bad.output
+
+
+def _check_event_files(folder, rows, lake, stdout):
+    """``--tensorboard``: each curve of the run, read back from its event files with
+    TensorBoard's own reader, equals what the artifacts hold."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def scalars(stage, tag):
+        acc = EventAccumulator(str(folder / stage))
+        acc.Reload()
+        return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+    assert sorted(p.name for p in folder.iterdir()) == ["combo", "focal", "macaw", "merpo", "train"]
+    keys = {s: v["key"] for s, v in json.loads(stdout)["stages"].items()}
+    history = json.loads(lake.find(keys["train"]).file("history.json").read_text())
+    got = scalars("train", "loss/total")
+    assert [s for s, _ in got] == [h["step"] for h in history]
+    assert [v for _, v in got] == pytest.approx([h["total"] for h in history], rel=1e-6)
+    (task,) = [
+        r["task_id"] for r in json.loads(lake.find(keys["combo"]).file("results.json").read_text())
+    ]
+    curves = {"combo": rows[0]["combo_curve"]}
+    curves |= {c: rows[0]["baselines"][c]["curve"] for c in ("focal", "macaw", "merpo")}
+    for stage, curve in curves.items():
+        got = scalars(stage, f"return/{task}")
+        assert [s for s, _ in got] == [p[0] for p in curve]
+        assert [v for _, v in got] == pytest.approx([p[1] for p in curve], rel=1e-6)

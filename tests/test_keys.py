@@ -185,3 +185,10 @@ def test_keys_are_the_same_in_a_fresh_process(tiny_doc):
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout
     assert json.loads(out.strip().splitlines()[-1]) == _keys(tiny_doc)
+
+
+def test_where_tensorboard_writes_is_no_part_of_a_key(tiny_doc):
+    """A log setting: ``[pipeline] tensorboard`` moves no key (DESIGN.md's rule for paths)."""
+    logged = {**tiny_doc, "pipeline": {**tiny_doc["pipeline"], "tensorboard": "tb"}}
+    assert spec_from_dict(logged).tensorboard == "tb"
+    assert _keys(logged) == _keys(tiny_doc)

@@ -90,7 +90,13 @@ def run_pipeline(
         ctx.reporter.log(
             f"[{stage}] {'cached' if o.cached else f'done in {o.seconds:.1f}s'} ({o.key})"
         )
-    return RunResult(outcomes, collect_results(lake, {s: ctx.keys[s] for s in stages}))
+    ran = {s: ctx.keys[s] for s in stages}
+    if spec.tensorboard is not None:  # the curves, from the committed artifacts
+        from pldmm.report.tensorboard import write_curves
+
+        folders = write_curves(lake, ran, spec.tensorboard, spec.name)
+        ctx.reporter.log(f"tensorboard: {len(folders)} event folders in {spec.tensorboard}")
+    return RunResult(outcomes, collect_results(lake, ran))
 
 
 def collect_results(lake: Lake, keys: dict[str, StageKey]) -> list[dict]:

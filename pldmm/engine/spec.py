@@ -118,6 +118,7 @@ PIPELINE_KEYS = {
     "seed": int,
     "device": str,
     "dataset": str,
+    "tensorboard": str,  # a folder for the curves' TensorBoard event files; never in a key
     "preset": str,  # a setting's paper settings (pldmm_offline.presets) under the file's own
 }
 
@@ -144,6 +145,7 @@ class PipelineSpec:
     baselines: BaselinesConfig | None = None
     drift: DriftConfig | None = None
     tasks: TaskSet | None = None  # [tasks]; None: the family's own split
+    tensorboard: str | None = None  # [pipeline] tensorboard: where `pldmm run` writes curves
     # each [baselines] method's resolved configuration, by code
     baseline_models: dict[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -582,5 +584,6 @@ def spec_from_dict(
         device=head.get("device", "cpu"),
         dataset=head.get("dataset"),
         tasks=tasks,
+        tensorboard=head.get("tensorboard"),
         **configs,
     )

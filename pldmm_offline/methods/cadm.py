@@ -54,7 +54,7 @@ from numpy.typing import ArrayLike
 from torch import nn
 
 from ..data import Transitions
-from ..device import device_of, generator_on
+from ..device import device_of, generator_on, seeded
 from ..ensemble import (
     EnsembleMLP,
     EnsemblePersonalized,
@@ -287,8 +287,7 @@ class CaDMSampler:
 
 def build_cadm(data: Transitions, action_dim: int, cfg: CaDMConfig, seed: int) -> CaDM:
     """A fresh :class:`CaDM` initialized from ``seed``, normalizers fitted on ``data``."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
+    with seeded(seed):
         model = CaDM(data.obs_dim, action_dim, data.discrete, cfg)
     model.features.fit(data)
     return model

@@ -47,7 +47,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..data import Transitions
-from ..device import device_of
+from ..device import device_of, seeded
 from ..ensemble import (
     EnsembleLinear,
     EnsembleMLP,
@@ -184,8 +184,7 @@ class PerSim(nn.Module):
 def build_persim(data: Transitions, action_dim: int, cfg: PerSimConfig, seed: int) -> PerSim:
     """A fresh :class:`PerSim` for ``cfg.agents`` agents, initialized from ``seed``,
     normalizers fitted on ``data``."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
+    with seeded(seed):
         model = PerSim(data.obs_dim, action_dim, data.discrete, cfg)
     model.features.fit(data)
     return model

@@ -55,7 +55,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..device import generator_on
+from ..device import generator_on, seeded
 from ..model import mlp
 from ..numerics import check_losses
 from ..offpolicy import Batch
@@ -149,8 +149,7 @@ class FOCAL(Resumable):
         s, a = tasks[0].obs.shape[1], tasks[0].action.shape[1]
         device = tasks[0].obs.device
         self.generator = generator_on(device, cfg.seed)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed)
+        with seeded(cfg.seed):
             self.encoder = mlp(2 * s + a + 1, cfg.hidden, cfg.layers, cfg.latent_dim)
             self.actor = Gaussian(s + cfg.latent_dim, a, cfg)
             self.behaviour = Gaussian(s + cfg.latent_dim, a, cfg)

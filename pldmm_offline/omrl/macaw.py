@@ -44,7 +44,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from ..device import generator_on
+from ..device import generator_on, seeded
 from ..model import mlp
 from ..numerics import check_losses
 from ..offpolicy import Batch
@@ -108,8 +108,7 @@ class MACAW(Resumable):
         s, a = tasks[0].obs.shape[1], tasks[0].action.shape[1]
         self.device = tasks[0].obs.device
         self.generator = generator_on(self.device, cfg.seed)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed)
+        with seeded(cfg.seed):
             self.value = mlp(s, cfg.hidden, cfg.layers, 1)
             self.policy = Policy(s, a, cfg)
         self.value.to(self.device)

@@ -103,7 +103,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..device import generator_on
+from ..device import generator_on, seeded
 from ..ensemble import EnsembleMLP
 from ..model import mlp
 from ..numerics import check_losses
@@ -400,8 +400,7 @@ def fit_behaviour(data: TaskBuffer, cfg: MerPOConfig, generator: torch.Generator
     """Each task's behaviour policy, a tanh-Gaussian by maximum likelihood (cloning), frozen."""
     t = data.size.shape[0]
     s, a = data.columns["obs"].shape[-1], data.columns["action"].shape[-1]
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
+    with seeded(cfg.seed):
         policy = Actor(s, a, cfg.hidden, cfg.layers, members=t)
     policy.to(data.size.device)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.bc_lr)
@@ -435,8 +434,7 @@ class RAC:
         t = z.shape[0]
         s, a = real.columns["obs"].shape[-1], real.columns["action"].shape[-1]
         device = z.device
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed + 1)
+        with seeded(cfg.seed + 1):
             self.actor = Actor(s, a, cfg.hidden, cfg.layers, members=t)
             self.critic = TwinQ(s, a, cfg.hidden, cfg.layers, members=t)
         if critic is not None:
@@ -559,8 +557,7 @@ class MerPO(Resumable):
         self.generator = generator_on(self.device, cfg.seed)
         s, a = tasks[0].obs.shape[1], tasks[0].action.shape[1]
         pooled = Batch(*(torch.cat([getattr(b, f) for b in tasks]) for f in Batch._fields))
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed)
+        with seeded(cfg.seed):
             self.model = TaskDynamics(pooled, cfg)
             self.meta = Actor(s, a, cfg.hidden, cfg.layers, members=1)
         self.model.to(self.device)
