@@ -36,6 +36,7 @@ from typing import cast
 from scipy import stats
 
 from pldmm.report import gather as rp
+from pldmm_offline.methods.registry import PLDMM, methods
 
 DEFAULT = "prediction_error_reading"  # the verdict's reading of §5.3 (pldmm metrics' default)
 ACCUMULATED = "prediction_error"  # the evaluate stage's literal, accumulated error
@@ -170,11 +171,12 @@ def paired(
     return tuple(seeds), tuple(effects)
 
 
+# the report's method codes (PLDMM's own is "pldmm") named by the registry's titles
 NAMES = {
-    "pldmm": "PLDMM", "mlp": "PLDMM-MLP", "onehot": "one-hot", "supervised": "supervised",
-    "vanilla_cadm": "Vanilla CaDM", "pets_cadm": "PE-TS CaDM", "persim": "PerSim",
-    "persim_m": "PerSim-M", "pldmm_ppo": "PLDMM + PPO",
-}  # fmt: skip
+    "pldmm": PLDMM.title,
+    "pldmm_ppo": f"{PLDMM.title} + PPO",
+    **{code: m.title for code, m in methods().items() if m is not PLDMM},
+}
 
 
 def _name(method: str, variant: str) -> str:
