@@ -14,12 +14,12 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from pldmm.lake.remote import open_lake
 from rich.table import Table
 
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import load_spec
+from pldmm.lake.remote import open_lake
 from pldmm.stages import check_stage, make_context, run_stage
 from pldmm_offline.families import PluginError, list_families, load_plugin_families
 from pldmm_offline.methods.registry import get_method

@@ -8,7 +8,6 @@ from typing import Annotated, Any
 
 import torch
 import typer
-from pldmm.lake.remote import open_lake
 
 from pldmm.bench.lake import storage_benchmark
 from pldmm.bench.method import box_shapes, evaluate_benchmark, mpc_benchmark, train_benchmark
@@ -21,6 +20,7 @@ from pldmm.bench.policies import (
     ppo_benchmark,
 )
 from pldmm.engine.errors import PipelineError
+from pldmm.lake.remote import open_lake
 from pldmm_offline.device import DeviceError, runtime_device
 from pldmm_offline.families import get_family
 from pldmm_offline.model import MetaModelConfig

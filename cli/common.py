@@ -9,11 +9,11 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from pldmm.lake.errors import LakeError
 from rich.console import Console
 from rich.table import Table
 
 from pldmm.engine.errors import PipelineError
+from pldmm.lake.errors import LakeError
 from pldmm_offline.data import DataError
 from pldmm_offline.families import UnknownFamilyError
 from pldmm_offline.numerics import NonFiniteError

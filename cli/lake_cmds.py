@@ -9,12 +9,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from pldmm.lake.errors import LakeError
-from pldmm.lake.remote import open_lake
-from pldmm.lake.store import GRACE_S, Lake, not_published
 from rich.table import Table
 
 from pldmm.engine.errors import PipelineError
+from pldmm.lake.errors import LakeError
+from pldmm.lake.remote import open_lake
+from pldmm.lake.store import GRACE_S, Lake, not_published
 from pldmm.report.table6 import beside_table6
 from pldmm.sharing import (
     export_artifact,

@@ -7,13 +7,13 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from pldmm.lake.remote import open_lake
-from pldmm.lake.store import Artifact, Lake
 from rich.table import Table
 
 from pldmm.engine.cache import plan
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.spec import load_spec
+from pldmm.lake.remote import open_lake
+from pldmm.lake.store import Artifact, Lake
 from pldmm.report.metrics import artifact_readings, fit_to_paper, paper_rows, setting_of
 from pldmm_offline.metrics import DEFAULT_READING, READINGS, REPORTED
 

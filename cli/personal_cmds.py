@@ -8,9 +8,9 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from pldmm.lake.remote import open_lake
 
 from pldmm.engine.spec import section_config
+from pldmm.lake.remote import open_lake
 from pldmm.stages.personalize import (
     load_personalized_artifact,
     load_reward,

@@ -8,12 +8,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from pldmm.lake.publish import BUDGET_BYTES, Copied, PublishRule, is_published, open_published
-from pldmm.lake.remote import open_lake
-from pldmm.lake.store import Lake
 
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.evidence import publish_targets, restore_targets
+from pldmm.lake.publish import BUDGET_BYTES, Copied, PublishRule, is_published, open_published
+from pldmm.lake.remote import open_lake
+from pldmm.lake.store import Lake
 
 from .common import DEFAULT_LAKE, LakeOpt, guarded, lake_app
 

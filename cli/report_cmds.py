@@ -6,13 +6,13 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from pldmm.lake.remote import open_lake
-from pldmm.lake.union import read_lakes
 
 from pldmm.engine.cache import plan
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.spec import load_spec
 from pldmm.engine.sweep import load_sweep
+from pldmm.lake.remote import open_lake
+from pldmm.lake.union import read_lakes
 from pldmm.report.render import build
 
 from .common import DEFAULT_LAKE, app, guarded

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Annotated, cast
 
 import typer
-from pldmm.lake.remote import open_lake
 from rich.table import Table
 
 from pldmm.engine.errors import PipelineError
@@ -24,6 +23,7 @@ from pldmm.engine.sweep import (
     sweep_results,
     units_of,
 )
+from pldmm.lake.remote import open_lake
 from pldmm_offline.device import DeviceError, runtime_device
 
 from .common import DEFAULT_LAKE, LakeOpt, QuietOpt, app, bench_app, guarded, out, print_json

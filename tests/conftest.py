@@ -9,11 +9,11 @@ import shutil
 import pyarrow.fs as pafs
 import pytest
 from moto.server import ThreadedMotoServer
-from pldmm.lake.store import Lake
 
 from pldmm.engine.progress import Bar, Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import Lake
 
 TINY = {
     "pipeline": {"name": "tiny", "family": "cartpole_force", "seed": 0},

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from pldmm.cli.app import app
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm_offline.data import Transitions
 from pldmm_offline.evaluation import OnlineAdaptive, episode_returns
 from pldmm_offline.families import get_family

@@ -7,11 +7,11 @@ import shutil
 from pathlib import Path
 
 import pytest
-from pldmm.cli.app import app
-from pldmm.lake.store import Lake
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.sweep import load_sweep
+from pldmm.lake.store import Lake
 from pldmm.report.claims import Comparison, decide, interval, verdict
 from pldmm.report.render import build
 

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import torch
 from conftest import TINY_COMBO
+from typer.testing import CliRunner
+
 from pldmm.cli.app import app
 from pldmm.cli.common import out
 from pldmm.lake.store import Lake
-from typer.testing import CliRunner
 
 runner = CliRunner()
 

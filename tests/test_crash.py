@@ -13,10 +13,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from pldmm.cli.app import app
-from pldmm.lake.store import KINDS, MANIFEST
 from test_cli import write_pipeline
 from typer.testing import CliRunner
+
+from pldmm.cli.app import app
+from pldmm.lake.store import KINDS, MANIFEST
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import torch
 from conftest import TINY_COMBO
-from pldmm.cli.app import app
-from pldmm.lake.store import MANIFEST, Lake
 from test_cli import write_pipeline
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import MANIFEST, Lake
 from pldmm_offline.families import get_family, register_family
 
 

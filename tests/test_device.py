@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from pldmm.cli.app import app
 from test_cli import write_pipeline
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.cache import OMRL_CODES
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.progress import Reporter

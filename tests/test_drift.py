@@ -8,16 +8,16 @@ import json
 import numpy as np
 import pytest
 import torch
-from pldmm.cli.app import app
-from pldmm.lake.store import Lake
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.cache import plan
 from pldmm.engine.context import load_personalized
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import Lake
 from pldmm.stages import make_context
 from pldmm_offline.drift import (
     DriftingEnv,

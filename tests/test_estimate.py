@@ -4,10 +4,10 @@ counted, and `sweep plan --by-method` summing a paper-budget run's seeds per met
 import json
 
 import pytest
-from pldmm.cli.app import app
 from test_sweep import write_sweep
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.estimate import DEFAULT_RATES, evaluate_parts, method_of, work_of
 from pldmm.engine.spec import spec_from_dict
 

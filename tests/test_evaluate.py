@@ -6,13 +6,13 @@ import shutil
 import numpy as np
 import pytest
 from conftest import StopAfter
-from pldmm.lake.durable import file_entry
-from pldmm.lake.store import Lake
 
 from pldmm.engine.cache import plan
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.progress import Reporter
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.durable import file_entry
+from pldmm.lake.store import Lake
 from pldmm.report.metrics import artifact_readings, fit_to_paper, paper_rows
 from pldmm.stages import make_context, run_stage
 from pldmm_offline.metrics import READINGS
@@ -200,8 +200,9 @@ def test_behavior_errors_use_the_behavior_policys_actions(tiny_run, tiny_doc, tm
 
 
 def test_metrics_command_prints_every_reading(tiny_run, tmp_path):
-    from pldmm.cli.app import app
     from typer.testing import CliRunner
+
+    from pldmm.cli.app import app
 
     lake, spec, _ = tiny_run
     art = _evaluate_artifact(lake, spec)
@@ -266,8 +267,9 @@ def test_mpc_batches_commit_as_they_end_and_batch_units_is_no_part_of_the_key(
 def test_bench_plan_times_a_pipelines_trained_model_with_and_without_compaction(
     tiny_run, tiny_doc, tmp_path
 ):
-    from pldmm.cli.app import app
     from typer.testing import CliRunner
+
+    from pldmm.cli.app import app
 
     lake, _, _ = tiny_run
     toml = "".join(  # the tiny pipeline as a file (its values are TOML as JSON writes them)
@@ -288,8 +290,9 @@ def test_bench_plan_times_a_pipelines_trained_model_with_and_without_compaction(
 
 
 def test_lake_gc_lists_the_shelves_only_when_asked(tiny_run):
-    from pldmm.cli.app import app
     from typer.testing import CliRunner
+
+    from pldmm.cli.app import app
 
     lake, _, _ = tiny_run
     shelves = sorted((lake.root / "_units" / "evals").iterdir())

@@ -9,12 +9,12 @@ import sys
 import textwrap
 
 import pytest
-from pldmm.lake.store import Lake
 
 from pldmm.engine.cache import OMRL_CODES, plan
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import Lake
 from pldmm_offline.families import get_family, register_family
 
 COMPUTED = ("collect", "train", "adapt", "evaluate")  # random data: no behavior stage

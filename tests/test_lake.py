@@ -9,11 +9,12 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from pldmm.cli.app import app
 from pldmm.lake.errors import LakeError
 from pldmm.lake.store import Lake
 from pldmm.lake.transitions import read_task, to_table
-from typer.testing import CliRunner
 
 runner = CliRunner()
 
@@ -184,9 +185,8 @@ def test_pandas_and_duckdb_read_the_lake_without_our_code(tiny_run):
 
 
 def test_a_damaged_upstream_artifact_stops_the_next_stage(tiny_run, tmp_path):
-    from pldmm.lake.errors import LakeError as Damaged
-
     from pldmm.engine.progress import Reporter
+    from pldmm.lake.errors import LakeError as Damaged
     from pldmm.stages import make_context, run_stage
 
     lake, spec, result = tiny_run

@@ -13,12 +13,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from pldmm.cli.app import app
 from pldmm.lake.errors import LakeError
 from pldmm.lake.store import Lake
 from pldmm.lake.transitions import COLUMNS, write_task
-from typer.testing import CliRunner
-
 from pldmm.sharing import export_minari
 from pldmm_offline.collection import collect_task
 from pldmm_offline.families import get_family
@@ -440,8 +440,9 @@ def test_the_sweep_cell_cap_can_be_lowered(tmp_path, monkeypatch):
 
 
 def test_the_scale_benchmark_runs_at_a_tiny_size():
-    from pldmm.cli.app import app
     from typer.testing import CliRunner
+
+    from pldmm.cli.app import app
 
     sizes = ["--artifacts", "12,24", "--transitions", "2000,4000", "--cells", "3,6"]
     res = CliRunner().invoke(app, ["bench", "scale", *sizes, "--steps", "2", "--json"])

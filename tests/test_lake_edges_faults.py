@@ -16,13 +16,14 @@ from pathlib import Path
 import minari
 import pyarrow.fs as pafs
 import pytest
+from test_lake_edges import episodes, refused, snapshot, write_exported  # noqa: F401
+from typer.testing import CliRunner
+
 from pldmm.cli.app import app
 from pldmm.lake.errors import LakeError
 from pldmm.lake.remote import RemoteLake
 from pldmm.lake.store import Lake
 from pldmm.lake.transitions import read_task
-from test_lake_edges import episodes, refused, snapshot, write_exported  # noqa: F401
-from typer.testing import CliRunner
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,8 +116,9 @@ def test_a_dataset_with_an_unknown_parameter_exports_nothing(tmp_path, episodes)
     """A dataset committed before parameters were checked on import (here: written through the
     lake's own commit) names a parameter the family lacks: the export refuses it before any
     Minari dataset is written, instead of crashing at that task."""
-    from pldmm.lake.transitions import write_task
     from test_lake_edges import FORCES, columns
+
+    from pldmm.lake.transitions import write_task
 
     store = Lake(tmp_path / "lake")
     tasks = [{"task_id": t, "split": t.split("-")[0], "params": {"force": f}}

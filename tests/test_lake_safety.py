@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 import torch
 from packaging.requirements import Requirement
+from typer.testing import CliRunner
+
 from pldmm.cli.app import app
 from pldmm.lake.errors import LakeError
 from pldmm.lake.store import MANIFEST, Lake
-from typer.testing import CliRunner
-
 from pldmm.sharing import export_parquet
 
 runner = CliRunner()

@@ -6,11 +6,11 @@ import json
 import h5py
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from pldmm.cli.app import app
 from pldmm.lake.store import Lake
 from pldmm.lake.transitions import COLUMNS, read_task
-from typer.testing import CliRunner
-
 from pldmm_offline.collection import collect_task
 from pldmm_offline.families import get_family
 

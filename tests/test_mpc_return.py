@@ -5,12 +5,12 @@ candidate order) cannot. ``mpc_return >= 1`` held for all of those: on CartPole 
 
 import numpy as np
 import torch
-from pldmm.lake.store import Lake
 
 from pldmm.engine.context import seed_for
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import Lake
 from pldmm_offline.evaluation import episode_returns, stateless
 from pldmm_offline.families import get_family
 

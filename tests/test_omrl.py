@@ -163,12 +163,12 @@ def test_a_killed_meta_training_resumes_from_its_last_curve_point(tmp_path):
     from pathlib import Path
 
     import pytest
-    from pldmm.lake.store import Lake
 
     from pldmm.engine.cache import plan
     from pldmm.engine.progress import Bar, Reporter
     from pldmm.engine.runner import run_pipeline
     from pldmm.engine.spec import load_spec
+    from pldmm.lake.store import Lake
     from pldmm.stages import make_context, run_stage
 
     text = (Path(__file__).parents[1] / "pipelines" / "omrl_quick.toml").read_text()

@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 import pytest
-from pldmm.cli.app import app
-from pldmm.lake.transitions import read_task
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
+from pldmm.lake.transitions import read_task
 from pldmm.report.table6 import beside_table6
 from pldmm_offline import paper
 from pldmm_offline.families import get_family

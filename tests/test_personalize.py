@@ -6,13 +6,13 @@ import sys
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from pldmm.cli.app import app
-from pldmm.lake.store import Lake
-from pldmm.lake.transitions import to_table
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.progress import Reporter
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import Lake
+from pldmm.lake.transitions import to_table
 from pldmm.stages import make_context, run_stage
 from pldmm.stages.personalize import load_personalized_artifact, personalize
 from pldmm_offline.collection import collect_task

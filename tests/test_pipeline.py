@@ -9,13 +9,13 @@ import pytest
 import torch
 from conftest import StopAfter
 from gymnasium.utils.env_checker import check_env
-from pldmm.lake.errors import MissingArtifactError
-from pldmm.lake.store import MANIFEST, Lake
 
 from pldmm.engine.cache import KINDS, plan
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.progress import Bar, Reporter
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.errors import MissingArtifactError
+from pldmm.lake.store import MANIFEST, Lake
 from pldmm.stages import load_model, load_personalized, load_split, make_context, run_stage
 from pldmm_offline.adaptation import PersonalizedEnv
 from pldmm_offline.families import get_family

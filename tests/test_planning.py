@@ -337,8 +337,9 @@ def test_grouped_random_shooting_plans_each_seed_as_it_would_alone():
 def test_bench_plan_times_the_model_and_the_ceiling():
     import json
 
-    from pldmm.cli.app import app
     from typer.testing import CliRunner
+
+    from pldmm.cli.app import app
 
     args = ["bench", "plan", "--setting", "point_robot", "--episodes", "2", "--calls", "1"]
     args += ["--set", "evaluate.candidates=20", "--set", "evaluate.horizon=3"]

@@ -7,11 +7,11 @@ import sys
 import textwrap
 
 import pytest
-from pldmm.lake.store import Lake
 
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import Lake
 from pldmm_offline.families import FamilyError, PluginError, get_family, load_plugin_families
 
 PLUGIN = """

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 from conftest import TINY_COMBO
-from pldmm.lake.store import Lake
 from stable_baselines3 import PPO
 from test_combo import make as make_combo
 
@@ -17,6 +16,7 @@ from pldmm.engine.context import seed_for
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import Lake
 from pldmm_offline.combo import actors_act, train_combo, train_combos
 from pldmm_offline.ensemble import member_rows, stack_mlps
 from pldmm_offline.evaluation import episode_returns, episode_seeds, mpc_return, stateless
@@ -180,8 +180,9 @@ def test_combo_stage_returns_are_each_actor_evaluated_alone(tmp_path, tiny_doc):
 
 
 def test_bench_policy_eval_and_combo_report_their_rates():
-    from pldmm.cli.app import app
     from typer.testing import CliRunner
+
+    from pldmm.cli.app import app
 
     runner = CliRunner()
     args = ["bench", "policy-eval", "--setting", "point_robot", "--tasks", "2", "--runs", "2"]
@@ -206,8 +207,9 @@ def test_bench_policy_eval_and_combo_report_their_rates():
 
 
 def test_bench_ppo_and_omrl_report_steps_per_cpu_second():
-    from pldmm.cli.app import app
     from typer.testing import CliRunner
+
+    from pldmm.cli.app import app
 
     runner = CliRunner()
     r = runner.invoke(

@@ -8,16 +8,16 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-from pldmm.cli.app import app
-from pldmm.cli.publish_cmds import folder_bytes
-from pldmm.lake.publish import BUDGET_BYTES, PublishRule, is_published, open_published, publish
-from pldmm.lake.store import MANIFEST, Lake, not_published
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
+from pldmm.cli.publish_cmds import folder_bytes
 from pldmm.engine.cache import plan
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
+from pldmm.lake.publish import BUDGET_BYTES, PublishRule, is_published, open_published, publish
+from pldmm.lake.store import MANIFEST, Lake, not_published
 from pldmm.stages import make_context
 
 runner = CliRunner()

@@ -5,10 +5,10 @@ import dataclasses
 import typing
 
 import pytest
-from pldmm.cli.app import app
 from test_cli import write_pipeline
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.spec import OPTIONAL_SECTIONS, SECTIONS, spec_from_dict
 from pldmm_offline.ranges import ranges_of

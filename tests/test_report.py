@@ -12,13 +12,13 @@ import matplotlib.image as mpimg
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from pldmm.cli.app import app
-from pldmm.lake.store import Lake
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import Lake
 from pldmm.report.gather import COLUMNS, Cell, Value, gather, paper_tables
 from pldmm.report.render import DPI, FIG_SIZE
 from pldmm_offline import paper

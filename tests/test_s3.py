@@ -11,13 +11,13 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 import pytest
-from pldmm.cli.app import app
-from pldmm.lake.remote import RemoteLake
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.remote import RemoteLake
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]

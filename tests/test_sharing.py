@@ -5,16 +5,16 @@ import gymnasium as gym
 import minari
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from pldmm.cli.app import app
+from pldmm.engine.progress import Reporter
+from pldmm.engine.runner import run_pipeline
+from pldmm.engine.spec import spec_from_dict
 from pldmm.lake.errors import LakeError, MissingArtifactError
 from pldmm.lake.minari_io import read_dataset
 from pldmm.lake.store import Lake
 from pldmm.lake.transitions import read_task
-from typer.testing import CliRunner
-
-from pldmm.engine.progress import Reporter
-from pldmm.engine.runner import run_pipeline
-from pldmm.engine.spec import spec_from_dict
 from pldmm.sharing import export_minari, export_parquet, import_minari, import_parquet
 
 runner = CliRunner()
@@ -138,6 +138,7 @@ def test_imported_key_missing_from_the_lake(tiny_doc, tmp_path):
 
 def test_import_of_a_broken_episode_exits_2_and_leaves_the_lake_as_it_was(tiny_run, tmp_path):
     import pyarrow.parquet as pq
+
     from pldmm.lake.transitions import to_table
 
     lake, _, _ = tiny_run

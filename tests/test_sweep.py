@@ -13,15 +13,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from pldmm.cli.app import app
-from pldmm.lake.remote import open_lake
 from typer.testing import CliRunner
 
+from pldmm.cli.app import app
 from pldmm.engine.executors import LocalExecutor
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
 from pldmm.engine.sweep import load_sweep, run_sweep, sweep_results, units_of
+from pldmm.lake.remote import open_lake
 
 runner = CliRunner()
 PLDMM = [sys.executable, "-c", "from pldmm.cli.app import main; main()"]
@@ -272,8 +272,9 @@ def test_a_setting_axis_moves_the_preset_with_the_family(tmp_path, tiny_doc):
 
 
 def test_a_sweep_file_nested_too_deeply_is_one_line(tmp_path):
-    from pldmm.cli.app import app
     from typer.testing import CliRunner
+
+    from pldmm.cli.app import app
 
     deep = tmp_path / "deep.toml"
     deep.write_text('[sweep]\nname = "deep"\n[axes]\nseed = ' + "[" * 5000 + "]" * 5000 + "\n")

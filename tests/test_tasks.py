@@ -1,13 +1,13 @@
 """`[tasks]` in a pipeline file: listed and generated task sets replace the family's split."""
 
 import pytest
-from pldmm.lake.store import Lake
 
 from pldmm.engine.cache import plan
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import spec_from_dict
+from pldmm.lake.store import Lake
 from pldmm_offline.families import get_family
 from pldmm_offline.families.tasks import TaskSetError, check_task, evenly, sample
 
