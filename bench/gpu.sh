@@ -78,7 +78,7 @@ EOF
   say "${why##*$'\n'}"  # the last line: the device's refusal, or the import's error
   exit 2
 fi
-PLDMM=("$PY" -m cli.app)
+PLDMM=("$PY" -m pldmm.cli.app)
 
 # ----- budgets --------------------------------------------------------------------------------
 if [ "$BUDGET" = tiny ]; then  # the script's own check on a laptop's CPU

@@ -458,7 +458,7 @@ def bench_scale(
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """How ls/verify/gc/a cached run, training and sweep planning grow with the work: each
-    figure beside its ratio to the smallest size (pipelines/scale_bench.py)."""
+    figure beside its ratio to the smallest size (pldmm/bench/scale.py)."""
     from pldmm.bench.scale import lake_scale, sweep_scale, train_scale
 
     result: dict[str, Any] = {}

@@ -1,5 +1,5 @@
 """`pldmm personalize`, `pldmm plan` and `pldmm ppo KEY`: a trained model personalized from a
-user's own trajectories, and policies on it, with no environment (pipelines/personalize.py)."""
+user's own trajectories, and policies on it, with no environment (pldmm/stages/personalize.py)."""
 
 from __future__ import annotations
 

@@ -120,7 +120,7 @@ class Copied:
 def _copy(src: Artifact, dst: Lake, keep, note: dict | None, whole: bool = False) -> Copied:
     """Copy ``src`` into ``dst`` under its own kind and key: the files ``keep`` accepts, each
     re-hashed against the manifest while copied, then the manifest, then one rename (the
-    commit protocol of :class:`~lake.store.Lake`)."""
+    commit protocol of :class:`~pldmm.lake.store.Lake`)."""
     final = dst.path(src.kind, src.key)
     with dst.lease(src.kind, src.key):
         if dst.exists(src.kind, src.key):

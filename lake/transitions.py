@@ -25,7 +25,7 @@ inference keeps them as strings. Task parameters and provenance are stored in th
 schema metadata under ``pldmm`` and, per dataset, in the ``tasks.json`` sidecar.
 
 The lake is the boundary where data is checked: :func:`read_task` rejects missing columns,
-wrong types or shapes and non-finite values with a :class:`~lake.errors.LakeError`.
+wrong types or shapes and non-finite values with a :class:`~pldmm.lake.errors.LakeError`.
 """
 
 from __future__ import annotations

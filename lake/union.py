@@ -1,6 +1,6 @@
 """Several lakes read as one: ``pldmm report --lake results --lake lake-data``.
 
-A :class:`LakeSet` answers the reading calls of :class:`~lake.store.Lake` (``list``, ``get``,
+A :class:`LakeSet` answers the reading calls of :class:`~pldmm.lake.store.Lake` (``list``, ``get``,
 ``exists``, ``find``) over an ordered list of lakes. A key held by several lakes counts once:
 the first lake that holds it answers (artifacts under one key are the same artifact wherever
 they are, as the key hashes every input; ``verify`` in each lake checks its copy). It writes

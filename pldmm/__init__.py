@@ -12,14 +12,49 @@ Its sub-packages are the layers of ``docs/architecture.md`` above the method:
 The names below are the Python API (``docs/api.md``, :mod:`pldmm.api`). They load on first
 use, so ``import pldmm.lake`` does not pull in the stages. Importing ``pldmm`` registers
 ``pldmm/Personalized-v0`` with gymnasium (its entry point loads the API when made).
+
+Run from a source checkout that is not installed (``PYTHONPATH=.``, ``python -m`` in the
+repository root), ``pldmm.lake`` and ``pldmm.cli`` are found in ``lake/`` and ``cli/`` as the
+installed package has them (:class:`_Checkout`, the same map as pyproject's package-dir).
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
+
+
+class _Checkout(importlib.abc.MetaPathFinder):
+    """``pldmm.lake`` -> ``lake/``, ``pldmm.cli`` -> ``cli/`` of the checkout around this
+    package; consulted after the regular finders, so an installed or editable package wins."""
+
+    ROOT = Path(__file__).resolve().parent.parent
+    FOLDERS = {"pldmm.lake": "lake", "pldmm.cli": "cli"}
+
+    def find_spec(
+        self, name: str, path: Sequence[str] | None = None, target: ModuleType | None = None
+    ) -> importlib.machinery.ModuleSpec | None:
+        folder = self.FOLDERS.get(name)
+        init = self.ROOT / folder / "__init__.py" if folder else None
+        if init is None or not init.is_file():
+            return None
+        return importlib.util.spec_from_file_location(
+            name, init, submodule_search_locations=[str(init.parent)]
+        )
+
+
+if not (Path(__file__).resolve().parent / "lake").is_dir():  # not an installed wheel
+    if not any(isinstance(f, _Checkout) for f in sys.meta_path):
+        sys.meta_path.append(_Checkout())
 
 GYM_ID = "pldmm/Personalized-v0"
 
@@ -49,6 +84,10 @@ __all__ = [
     "results",
     "run",
 ]
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})
 
 
 def __getattr__(name: str) -> Any:  # PEP 562: the API loads when first named

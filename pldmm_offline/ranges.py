@@ -60,13 +60,18 @@ def ranges_of(cls: type) -> dict[str, Range]:
     base classes included)."""
     if cls in _RANGES:
         return _RANGES[cls]
-    hints = typing.get_type_hints(cls, include_extras=True)
+    try:
+        hints = typing.get_type_hints(cls, include_extras=True)
+    except NameError as e:  # an annotation naming what the class's module does not define
+        raise TypeError(f"{cls.__name__}: cannot read its field annotations ({e})") from None
     out: dict[str, Range] = {}
     for name, hint in hints.items():
-        if typing.get_origin(hint) is typing.Annotated:
-            for m in hint.__metadata__:
-                if isinstance(m, Range):
-                    out[name] = m
+        # Annotated[int, COUNT], or inside a union: Annotated[int, COUNT] | None
+        for part in (hint, *typing.get_args(hint)):
+            if typing.get_origin(part) is typing.Annotated:
+                for m in part.__metadata__:
+                    if isinstance(m, Range):
+                        out[name] = m
     _RANGES[cls] = out
     return out
 

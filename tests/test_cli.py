@@ -370,6 +370,14 @@ def test_omrl_quick_runs_end_to_end_with_every_method(tmp_path):
     assert r.exit_code == 0, r.output
     rows = json.loads(r.stdout)["results"]
     _check_event_files(tb / doc["pipeline"]["name"], rows, Lake(tmp_path / "lake"), r.stdout)
+    again = runner.invoke(  # cached: the curves are written again from the artifacts, once
+        app, ["run", str(pipe), "--lake", str(tmp_path / "lake"), "--json", "-q", *sets,
+              "--tensorboard", str(tb)],
+    )  # fmt: skip
+    assert again.exit_code == 0, again.output
+    folder = tb / doc["pipeline"]["name"]
+    assert all(len(list(f.glob("events.out.tfevents.*"))) == 1 for f in folder.iterdir())
+    _check_event_files(folder, rows, Lake(tmp_path / "lake"), again.stdout)
     assert len(rows) == 1 and {"focal", "macaw", "merpo"} <= set(doc)
     for row in rows:
         assert math.isfinite(row["combo_return"]["mean"])

@@ -130,3 +130,17 @@ def test_the_architecture_lists_every_package():
     text = (ROOT / "docs" / "architecture.md").read_text()
     missing = [p for p in listed if p not in text and f"{p.rpartition('.')[2]}/" not in text]
     assert missing == []
+
+
+def test_a_name_finds_a_built_in_file_and_a_path_never_does(tmp_path, monkeypatch):
+    from pldmm.engine.errors import PipelineError
+    from pldmm.engine.spec import find_file, load_spec
+
+    monkeypatch.chdir(tmp_path)  # no pipelines/ here
+    assert find_file("quickstart") == ROOT / "pipelines" / "quickstart.toml"
+    assert find_file("claims", "sweep") == ROOT / "pipelines" / "sweeps" / "claims.toml"
+    assert find_file("./quickstart.toml") == Path("./quickstart.toml")  # a path, as given
+    with pytest.raises(PipelineError, match="not found"):
+        load_spec("./quickstart.toml")
+    with pytest.raises(PipelineError, match=r"not found \(built-in pipelines: .*quickstart"):
+        load_spec("no_such_pipeline")

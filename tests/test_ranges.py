@@ -100,3 +100,22 @@ def test_cli_refuses_a_bad_set_before_any_work(tmp_path, tiny_doc, override, mes
     assert r.exit_code == 2, r.output
     assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not lake.exists()  # nothing written: no behavior or collect ran first
+
+
+def test_a_range_inside_an_optional_field_is_found():
+    """``Annotated[int, COUNT] | None`` keeps its range, as ``Annotated[int | None, COUNT]``."""
+    from dataclasses import dataclass
+    from typing import Annotated
+
+    from pldmm_offline.ranges import COUNT, RangedConfig
+
+    @dataclass(frozen=True)
+    class Optional(RangedConfig):
+        outside: Annotated[int, COUNT] | None = None
+        inside: Annotated[int | None, COUNT] = None
+
+    assert set(ranges_of(Optional)) == {"outside", "inside"}
+    with pytest.raises(ValueError, match="outside must be >= 1"):
+        Optional(outside=0)
+    with pytest.raises(ValueError, match="inside must be >= 1"):
+        Optional(inside=0)

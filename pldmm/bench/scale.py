@@ -7,8 +7,8 @@ work well above 10):
 
 * **lake**: a lake holding N artifacts (small evaluate-shaped ones, committed through the real
   commit protocol, plus the tiny pipeline of the tests, run once): seconds of ``lake ls``
-  (:meth:`~lake.store.Lake.list`), ``lake verify`` (every file re-hashed, every lineage
-  checked), ``lake gc --dry-run`` (:meth:`~lake.store.Lake.garbage`), a key lookup by prefix
+  (:meth:`~pldmm.lake.store.Lake.list`), ``lake verify`` (every file re-hashed, every lineage
+  checked), ``lake gc --dry-run`` (:meth:`~pldmm.lake.store.Lake.garbage`), a key lookup by prefix
   (what ``pldmm metrics KEY`` does) and a fully cached ``pldmm run`` of the tiny pipeline.
   The lake timings are the fastest of three calls.
 * **train**: steps/s of the meta-model's training on T synthetic transitions (CartPole-shaped

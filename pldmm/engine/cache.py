@@ -65,7 +65,7 @@ STAGE_VERSIONS = {
     "personalize": 1,  # `pldmm personalize`: not a pipeline stage
     "personalized_ppo": 3,  # `pldmm ppo KEY`: PPO in a personalized model; 2, 3: as ppo 4, 5
 }
-OMRL_CODES = OMRL_METHOD_CODES  # pldmm_offline.omrl's one list: each a stage of that name
+OMRL_CODES = OMRL_METHOD_CODES  # pldmm_offline.omrl.registry.CODES: each a stage of that name
 STANDALONE = ("personalize", "personalized_ppo")  # keyed like stages, run outside pipelines
 STAGES = tuple(s for s in STAGE_VERSIONS if s not in STANDALONE)
 KINDS = {

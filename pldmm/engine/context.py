@@ -56,7 +56,7 @@ class StageContext:
     @property
     def device(self) -> torch.device:
         """``[pipeline] device``, where every stage's models and tensors live (checked against
-        this machine when the context was made, :func:`~pipelines.stages.make_context`)."""
+        this machine when the context was made, :func:`~pldmm.stages.make_context`)."""
         return torch.device(self.spec.device)
 
     def upstream(self, stage: str):

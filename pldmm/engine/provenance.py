@@ -8,8 +8,8 @@ agree on it):
 * ``project``: the package version; the git commit of the checkout the code ran from, and
   whether its tracked source differed from that commit (``dirty``), where the code runs from a
   git checkout; and always ``source_digest``, the sha256 of the project's Python sources (the
-  packages ``pldmm_offline``, ``pipelines``, ``lake``, ``cli``, ``pldmm``), so an installed copy
-  without git history can still be matched to a commit.
+  packages ``pldmm_offline`` and ``pldmm``, named by their installed paths), so an installed
+  copy without git history can still be matched to a commit.
 * ``command``: the command line that asked for the work (for a sweep unit, the driver's, with
   the cell's name in ``pipeline``), with the program named by its basename.
 * ``machine``: CPU count and model, torch version and build, the device and its name, Python
@@ -61,12 +61,13 @@ def current_command() -> str:
 
 def source_files() -> dict[str, Path]:
     """The project's Python sources by their installed path (``pldmm/lake/store.py``), found
-    through the import system (``find_spec``: where each package lives, without loading it), so a
-    checkout and an installed wheel name them alike."""
+    through the import system (``find_spec``: where each package lives; only ``pldmm`` itself
+    is imported), so a checkout and an installed wheel name them alike."""
     out: dict[str, Path] = {}
     for package in ("pldmm_offline", "pldmm", "pldmm.lake", "pldmm.cli"):
         spec = importlib.util.find_spec(package)
-        assert spec is not None and spec.origin is not None, package
+        if spec is None or spec.origin is None:
+            raise RuntimeError(f"the project's package {package} is not importable")
         folder, prefix = Path(spec.origin).resolve().parent, package.replace(".", "/")
         for p in folder.rglob("*.py"):
             out[f"{prefix}/{p.relative_to(folder).as_posix()}"] = p

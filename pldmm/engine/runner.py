@@ -75,6 +75,10 @@ def run_pipeline(
     ``until``, only that stage and what it reads run (``pldmm run --until evaluate`` leaves
     the policy stages out of a long batch job)."""
     forced = {check_stage(s) for s in force}
+    if spec.tensorboard is not None:  # before any stage runs, not after hours of work
+        from pldmm.report.tensorboard import check_writer
+
+        check_writer()
     ctx = make_context(lake, spec, reporter or Reporter())
     if until is not None:
         if check_stage(until) not in ctx.keys:

@@ -407,8 +407,8 @@ def parse_override(text: str) -> tuple[str, str, object]:
 
 
 def builtin_folder() -> Path:
-    """The built-in pipeline files: ``pipelines/`` of a source checkout (an editable install),
-    else the installed package's data folder ``pldmm/pipelines/``."""
+    """The built-in pipeline files: the installed package's data folder ``pldmm/pipelines/``,
+    else ``pipelines/`` of the source checkout around the package (an editable install)."""
     import pldmm
 
     here = Path(pldmm.__file__).resolve().parent
@@ -423,8 +423,8 @@ def find_file(target: str | os.PathLike[str], what: str = "pipeline") -> Path:
     ``quickstart`` (or ``quickstart.toml``) for a pipeline, ``claims`` for a sweep
     (``sweeps/``). A missing file is one line that lists the built-in names."""
     path = Path(target)
-    if path.exists() or len(path.parts) > 1:
-        return path
+    if path.exists() or any(sep in str(target) for sep in ("/", "\\")):
+        return path  # a path as given (``./x.toml`` included), never a built-in name
     folder = builtin_folder() / ("sweeps" if what == "sweep" else "")
     name = path.name if path.suffix == ".toml" else f"{path.name}.toml"
     if (folder / name).is_file():

@@ -36,7 +36,7 @@ Axes:
 * ``section.key`` sets one field of one table (``baselines.methods`` included); the pipeline
   loader checks it like any ``--set``.
 
-A cell is an ordinary :class:`~pipelines.spec.PipelineSpec`; its stages go through the stage
+A cell is an ordinary :class:`~pldmm.engine.spec.PipelineSpec`; its stages go through the stage
 cache, so cells share every artifact whose key they share. The units of work are the distinct
 (stage, key) pairs of all cells; a unit runs once its upstream units are committed. The lake is
 the only shared state: a killed driver is rerun and does only the missing work; a unit killed in

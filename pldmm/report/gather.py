@@ -25,7 +25,7 @@ Choices the paper leaves open, made here:
   of an error, over its episodes. We say how many seeds stand behind a cell.
 * **One value per seed.** Several evaluate artifacts can hold the same seed's number for a
   cell: a run grown with more repeats, or rerun to add the oracle or a baseline (a new key
-  that reuses the shelved units, ``pldmm.stages.method_units``), or run with another
+  that reuses the shelved units, ``pldmm.stages.evaluate.method_units``), or run with another
   planner. A cell takes one of them per seed: the one with the most episodes behind it
   (column ``episodes``), then the newest (``created``), never their mean as if they were
   seeds.

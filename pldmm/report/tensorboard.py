@@ -13,11 +13,13 @@ committed artifacts hold, so a cached stage is written as well as one that just 
 PPO's curves are SB3's own (its ``tensorboard_log``). The writer is torch's
 :class:`~torch.utils.tensorboard.SummaryWriter`, which needs the ``tensorboard`` package
 (``pip install pldmm-offline[tensorboard]``); without it the export is one clear error. The
-event files are a view of the lake, never an input: nothing reads them back.
+event files are a view of the lake, never an input: nothing reads them back. ``pldmm sweep``
+writes none (a sweep's cells are many pipelines; run one with ``--tensorboard`` for its curves).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -48,15 +50,21 @@ def stage_scalars(lake: Lake, stage: str, key: StageKey) -> Iterator[Scalar]:
                 yield f"return_std/{row['task_id']}", float(std), int(step)
 
 
-def write_curves(lake: Lake, keys: Mapping[str, StageKey], out: str | Path, run: str) -> list[Path]:
-    """Write the curves of every committed artifact in ``keys`` under ``out/run/<stage>/``;
-    return the folders written."""
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
+def check_writer() -> None:
+    """One clear error, before any work, where the ``tensorboard`` package is missing."""
+    if importlib.util.find_spec("tensorboard") is None:
         raise PipelineError(
             "--tensorboard needs the tensorboard package: pip install 'pldmm-offline[tensorboard]'"
-        ) from None
+        )
+
+
+def write_curves(lake: Lake, keys: Mapping[str, StageKey], out: str | Path, run: str) -> list[Path]:
+    """Write the curves of every committed artifact in ``keys`` under ``out/run/<stage>/``,
+    the event files of an earlier export replaced (a rerun shows each curve once); return the
+    folders written."""
+    check_writer()
+    from torch.utils.tensorboard import SummaryWriter
+
     written = []
     for stage, key in keys.items():
         if not lake.exists(key.kind, key.key):
@@ -65,6 +73,9 @@ def write_curves(lake: Lake, keys: Mapping[str, StageKey], out: str | Path, run:
         if not scalars:
             continue
         folder = Path(out) / run / stage.replace(":", "-")
+        for old in folder.glob("events.out.tfevents.*"):  # only the event files it wrote
+            if old.is_file() and not old.is_symlink():
+                old.unlink()
         with SummaryWriter(log_dir=str(folder)) as writer:
             for tag, value, step in scalars:
                 writer.add_scalar(tag, value, step)

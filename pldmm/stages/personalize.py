@@ -259,7 +259,8 @@ def online_source(p: PersonalizedArtifact, online: dict | None) -> WindowLatents
 
 def tracked(p: PersonalizedArtifact, online: WindowLatents) -> TrackedModel:
     """``p``'s model with online task inference; only a meta-model's latents can follow."""
-    reads = get_method(p.info["method"]).reads_context
+    # a plug-in written before the attribute existed is treated as the meta-model methods are
+    reads = getattr(get_method(p.info["method"]), "reads_context", True)
     if not isinstance(p.model, PersonalizedModel) or not reads:  # no context to re-read
         raise PipelineError(
             f"online task inference needs a meta-model with a context encoder; {p.key} is a "

@@ -26,7 +26,7 @@ An implementation answers, in pipeline order:
   (:meth:`~TaskInference.personalize`) the personalized model that evaluate, the planners,
   PPO and COMBO run, any object with the :class:`~pldmm_offline.adaptation.Personalized` API.
 
-Plugging in a new method (e.g. a baseline in ``pldmm_offline/baselines/``): write a class with
+Plugging in a new method (e.g. a baseline in ``pldmm_offline/methods/``): write a class with
 the attributes and methods of :class:`TaskInference` (no subclassing needed: it is a Protocol),
 then add an instance to :mod:`pldmm_offline.methods.registry` (a built-in method) or call
 :func:`~pldmm_offline.methods.registry.register` with one (a plug-in). Its

@@ -176,15 +176,15 @@ class FOCAL(Resumable):
             return self.embed(context).mean(0)
 
     def adapt(self, context: Batch) -> torch.Tensor:
-        """:class:`OfflineMetaPolicy`: FOCAL adapts by inference alone (no gradient step)."""
+        """FOCAL adapts by inference alone (no gradient step)."""
         return self.infer(context)
 
     def unadapted(self, context: Batch) -> torch.Tensor:
-        """:class:`OfflineMetaPolicy`: the same vector (FOCAL takes no test-task step)."""
+        """The same vector (FOCAL takes no test-task step)."""
         return self.infer(context)
 
     def pretrain(self) -> list[float]:
-        """:class:`OfflineMetaPolicy`: the encoder, trained before and apart from the policy."""
+        """The encoder, trained before and apart from the policy."""
         return self.fit_encoder()
 
     def _sample(self, b: Batch, n: int) -> Batch:

@@ -196,7 +196,7 @@ class MACAW(Resumable):
         }
 
     def unadapted(self, context: Batch) -> None:
-        """:class:`OfflineMetaPolicy`: the meta-policy itself (``act(obs, None)``)."""
+        """:class:`~.protocol.OfflineMetaPolicy`: the meta-policy itself (``act(obs, None)``)."""
         return None
 
     def act(self, obs: torch.Tensor, adapted: dict[str, Params] | None = None) -> torch.Tensor:

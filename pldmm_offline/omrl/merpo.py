@@ -539,8 +539,8 @@ class RAC:
 # ----- MerPO ---------------------------------------------------------------------------------
 class MerPO(Resumable):
     """MerPO on the training tasks' transitions (one :class:`Batch` each; actions in [-1, 1]),
-    an :class:`~pldmm_offline.omrl.OfflineMetaPolicy`. Everything lives on ``device`` (default:
-    the device of the tasks' tensors)."""
+    an :class:`~pldmm_offline.omrl.protocol.OfflineMetaPolicy`. Everything lives on ``device``
+    (default: the device of the tasks' tensors)."""
 
     RESUMABLE = (
         *("model", "meta", "meta_opt", "generator", "step"),
@@ -616,7 +616,7 @@ class MerPO(Resumable):
         return rac.actor
 
     def unadapted(self, context: Batch) -> None:
-        """:class:`OfflineMetaPolicy`: the meta-policy itself (``act(obs, None)``)."""
+        """:class:`~.protocol.OfflineMetaPolicy`: the meta-policy itself (``act(obs, None)``)."""
         return None
 
     def act(self, obs: torch.Tensor, adapted: Actor | None = None) -> torch.Tensor:
