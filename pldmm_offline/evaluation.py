@@ -119,6 +119,20 @@ def stateless(fn: Callable[[torch.Tensor], torch.Tensor]) -> Policy:
     return lambda obs, episodes: fn(obs)
 
 
+def zero_action(low: np.ndarray, high: np.ndarray) -> Policy:
+    """The policy that does nothing: every action 0, clipped into the box ``[low, high]``. Its
+    return is the floor that a learned policy must beat to count (the gate of C6,
+    docs/claims-protocol.md: no method at the budgets measured so far did)."""
+
+    def act(obs: torch.Tensor, episodes: torch.Tensor) -> torch.Tensor:
+        lo = torch.as_tensor(low, dtype=torch.float32, device=obs.device)
+        hi = torch.as_tensor(high, dtype=torch.float32, device=obs.device)
+        zeros = torch.zeros(obs.shape[0], lo.shape[0], dtype=torch.float32, device=obs.device)
+        return zeros.clamp(lo, hi)
+
+    return act
+
+
 @runtime_checkable
 class OnlineAdaptive(Protocol):
     """A personalized model that keeps adapting during the real episodes it plans in (CaDM's

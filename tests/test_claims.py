@@ -185,3 +185,50 @@ def test_docs_claims_md_is_what_the_report_regenerates_from_results(tmp_path):
         "docs/claims.md is out of date: pldmm report pipelines/sweeps/claims.toml --lake "
         "results --out R --format md, then copy R/claims.md to docs/claims.md"
     )
+
+
+def _c6_rows(values: dict[tuple[str, int], tuple[float, float, float]]) -> list[dict]:
+    """Report rows of one Point-Robot task: per (method, seed) its return and its zero-action
+    floor's mean and spread."""
+    rows = []
+    for (method, seed), (mean, floor, spread) in values.items():
+        for m, mu, sd in ((method, mean, 0.0), (method + ":zero_action", floor, spread)):
+            rows.append({
+                "setting": "point_robot", "data": "eps20", "method": m, "variant": "",
+                "task_id": "test-00", "dynamic_index": None, "param": 0.0, "in_range": True,
+                "metric": "return", "mean": mu, "std": sd, "seed": seed, "key": "k",
+                "episodes": 5, "created": "",
+            })  # fmt: skip
+    return rows
+
+
+def test_c6_counts_a_method_only_where_it_beats_doing_nothing():
+    from pldmm.report.claims import decide
+
+    # COMBO beats its floor (-10 ± 1) on every seed; FOCAL does not (-9.5 against -10 ± 1), so
+    # FOCAL counts as its floor: the gated difference is COMBO's return minus FOCAL's floor
+    rows = _c6_rows({
+        ("pldmm_combo", 0): (-5.0, -10.0, 1.0), ("pldmm_combo", 1): (-6.0, -10.0, 1.0),
+        ("pldmm_combo", 2): (-5.5, -10.0, 1.0),
+        ("focal", 0): (-9.5, -10.0, 1.0), ("focal", 1): (-9.6, -10.0, 1.0),
+        ("focal", 2): (-9.7, -10.0, 1.0),
+    })  # fmt: skip
+    (c6,) = [c for c in decide(rows) if c.code == "C6"]
+    (comparison,) = c6.comparisons
+    assert comparison.seeds == (0, 1, 2)
+    assert comparison.effects == pytest.approx((5.0, 4.0, 4.5))
+    assert c6.verdict == "holds" and not c6.floor
+
+
+def test_c6_is_floor_when_no_method_beats_doing_nothing():
+    from pldmm.report.claims import decide
+    from pldmm.report.render import claims_markdown
+
+    rows = _c6_rows({
+        ("pldmm_combo", 0): (-9.0, -10.0, 2.0), ("pldmm_combo", 1): (-9.5, -10.0, 2.0),
+        ("macaw", 0): (-12.0, -10.0, 2.0), ("macaw", 1): (-11.0, -10.0, 2.0),
+    })  # fmt: skip
+    (c6,) = [c for c in decide(rows) if c.code == "C6"]
+    assert c6.verdict == "floor"
+    assert "PLDMM + COMBO on test-00 (seed 0)" in c6.floor and "-9 against" in c6.floor
+    assert "*floor*: no method beats the zero-action policy" in claims_markdown([c6])

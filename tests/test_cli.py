@@ -381,15 +381,18 @@ def test_omrl_quick_runs_end_to_end_with_every_method(tmp_path):
     assert len(rows) == 1 and {"focal", "macaw", "merpo"} <= set(doc)
     for row in rows:
         assert math.isfinite(row["combo_return"]["mean"])
+        assert math.isfinite(row["combo_zero_action_return"]["mean"])
         curves = [row["combo_curve"]]
         for code in ("focal", "macaw", "merpo"):
             got = row["baselines"][code]
             assert math.isfinite(got["policy_return"]["mean"])
             assert math.isfinite(got["zero_shot_return"]["mean"])
+            assert math.isfinite(got["zero_action_return"]["mean"])  # C6's floor
             curves.append(got["curve"])
         for curve in curves:
             assert [p[0] for p in curve] == [0, 2, 4]
             assert all(len(p) == 3 and all(math.isfinite(v) for v in p) for p in curve)
+    _check_report_rows(Lake(tmp_path / "lake"), json.loads(r.stdout))
 
 
 def test_run_until_runs_only_that_stage_and_what_it_reads(tmp_path, tiny_doc):
@@ -433,3 +436,31 @@ def _check_event_files(folder, rows, lake, stdout):
         got = scalars(stage, f"return/{task}")
         assert [s for s, _ in got] == [p[0] for p in curve]
         assert [v for _, v in got] == pytest.approx([p[1] for p in curve], rel=1e-6)
+
+
+def _check_report_rows(lake, doc):
+    """The report reads the offline meta-RL baselines beside PLDMM + COMBO, each with the
+    zero-action policy's return on its own episodes (C6's floor), as the artifacts hold them."""
+    from pldmm.report.gather import gather
+
+    rows = [r for r in gather(lake) if r["metric"] == "return"]
+    by = {r["method"]: r for r in rows}
+    for code in ("focal", "macaw", "merpo"):
+        art = lake.find(doc["stages"][code]["key"])
+        (result,) = json.loads(art.file("results.json").read_text())["results"]
+        assert by[code]["mean"] == result["policy_return"]["mean"]
+        floor = by[f"{code}:zero_action"]
+        assert floor["mean"] == result["zero_action_return"]["mean"]
+        assert floor["std"] == result["zero_action_return"]["std"]
+        assert floor["episodes"] == art.manifest["inputs"]["config"]["eval_episodes"]
+    (combo,) = json.loads(lake.find(doc["stages"]["combo"]["key"]).file("results.json").read_text())
+    assert by["pldmm_combo"]["mean"] == combo["combo_return"]["mean"]
+    assert by["pldmm_combo:zero_action"]["mean"] == combo["zero_action_return"]["mean"]
+    assert all(math.isfinite(by[m]["mean"]) for m in by)
+    from pldmm.report.claims import decide  # C6 from these rows: one seed decides nothing
+
+    (c6,) = [c for c in decide(gather(lake)) if c.code == "C6"]
+    assert c6.verdict in ("floor", "inconclusive")
+    assert {c.label.split(" vs ")[1].split(" (")[0] for c in c6.comparisons} == {
+        "FOCAL", "MACAW", "MerPO"
+    }  # fmt: skip

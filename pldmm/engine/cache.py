@@ -53,15 +53,17 @@ STAGE_VERSIONS = {
     # combo 2: as ppo; 3: one generator for all randomness, one member rolls out; 4: COMBO's
     # defaults (no truncation unless `truncate`, rollout batch 50k), zero-shot row at step 0;
     # 5: as evaluate 5; 6: the test tasks' runs in lockstep, each curve point and the final
-    # evaluation one batch over the tasks (stacked actors: as ppo 6)
-    "combo": 6,
+    # evaluation one batch over the tasks (stacked actors: as ppo 6); 7: rows carry the
+    # zero-action policy's return on the same episodes (C6's floor)
+    "combo": 7,
     # MPC episodes whose true task changes mid-episode (pldmm_offline.drift); 2: recovery
     # steps count to the start of the recovered span (were its end)
     "drift": 2,
     # the offline meta-RL baselines (pldmm_offline/omrl)
-    "focal": 2,  # FOCAL (Li et al., 2020); 2: the KL's gradient reaches log pi_b(a_pi)
-    "macaw": 1,  # MACAW (Mitchell et al., 2021)
-    "merpo": 1,  # MerPO (Lin et al., 2022)
+    # each +1 when its rows gained the zero-action policy's return on the same episodes (C6)
+    "focal": 3,  # FOCAL (Li et al., 2020); 2: the KL's gradient reaches log pi_b(a_pi)
+    "macaw": 2,  # MACAW (Mitchell et al., 2021)
+    "merpo": 2,  # MerPO (Lin et al., 2022)
     "personalize": 1,  # `pldmm personalize`: not a pipeline stage
     "personalized_ppo": 3,  # `pldmm ppo KEY`: PPO in a personalized model; 2, 3: as ppo 4, 5
 }

@@ -43,6 +43,7 @@ class RunResult:
                             "ppo_return",
                             "combo_return",
                             "combo_curve",
+                            "combo_zero_action_return",
                             "drift",
                         )
                         if f in r
@@ -121,6 +122,8 @@ def collect_results(lake: Lake, keys: dict[str, StageKey]) -> list[dict]:
                 r[field] = got[field]
                 if f"{stage}_curve" in got:
                     r[f"{stage}_curve"] = got[f"{stage}_curve"]
+                if "zero_action_return" in got:  # the floor on the same episodes (C6's gate)
+                    r[f"{stage}_zero_action_return"] = got["zero_action_return"]
     if "drift" in keys:  # the episodes that drift, for the tasks they start from
         k = keys["drift"]
         rows = {r["task_id"]: r for r in lake.get(k.kind, k.key).metrics["results"]}
@@ -133,7 +136,6 @@ def collect_results(lake: Lake, keys: dict[str, StageKey]) -> list[dict]:
             rows = {r["task_id"]: r for r in lake.get(k.kind, k.key).metrics["results"]}
             for r in results:
                 got = rows[r["task_id"]]
-                r.setdefault("baselines", {})[code] = {
-                    f: got[f] for f in ("policy_return", "zero_shot_return", "curve")
-                }
+                fields = ("policy_return", "zero_shot_return", "zero_action_return", "curve")
+                r.setdefault("baselines", {})[code] = {f: got[f] for f in fields if f in got}
     return results

@@ -20,8 +20,11 @@ use the difference of the returns (C5: relative to MPC's, a non-inferiority marg
 C7 reads the adapt artifacts' latents, C8 their task-inference diagnostic.
 
 Choices the paper leaves open, made in the protocol and repeated here: the groups (in and out
-of the training range) are decided separately; C2 is out of range only, as the paper says it;
-C6 is not part of the protocol yet (docs/claims-protocol.md).
+of the training range) are decided separately; C2 is out of range only, as the paper says it.
+C6 compares returns through the protocol's gate: on each test task a method counts with its
+own mean return only where that beats the zero-action policy's (on the method's own episodes)
+by more than that policy's spread across them, and with the zero-action return otherwise; where
+no method passes the gate on any task and seed, C6 is *floor*, with the numbers, not a verdict.
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ ACCUMULATED = "prediction_error"  # the evaluate stage's literal, accumulated er
 GROUPS = {"in range": True, "out of range": False}
 CONFIDENCE = 0.95
 BASELINES = ("vanilla_cadm", "pets_cadm", "persim", "persim_m")
+OFFLINE_META_RL = ("focal", "macaw", "merpo")  # C6: against PLDMM + COMBO
+FLOOR = ":zero_action"  # the report's method suffix of a policy's zero-action return (C6's gate)
 C5_MARGIN = -0.1  # PPO's return may fall 10 % below MPC's and still count as comparable
 
 
@@ -106,9 +111,12 @@ class ClaimResult:
     setting: str  # "setting / data"
     text: str
     comparisons: tuple[Comparison, ...] = field(default_factory=tuple)
+    floor: str = ""  # C6: why no method counts (no method beat the zero-action policy)
 
     @property
     def verdict(self) -> str:
+        if self.floor:
+            return "floor"
         found = [c.verdict for c in self.comparisons]
         if not found or all(v == "not run" for v in found):
             return "not run"
@@ -139,6 +147,8 @@ def per_seed(rows: list[dict]) -> tuple[Values, dict[tuple, dict[str, bool]]]:
     for (setting, data, method, variant, metric, seed, task), r in best.items():
         if rp._finite(r["mean"]):
             out[(setting, data, method, variant, metric)][seed][str(task)] = float(r["mean"])
+        if method.endswith(FLOOR) and rp._finite(r["std"]):  # C6's gate: the floor's spread
+            out[(setting, data, method, variant, "spread")][seed][str(task)] = float(r["std"])
     return out, in_range
 
 
@@ -175,6 +185,8 @@ def paired(
 NAMES = {
     "pldmm": PLDMM.title,
     "pldmm_ppo": f"{PLDMM.title} + PPO",
+    "pldmm_combo": f"{PLDMM.title} + COMBO",
+    **{code: code.upper() if code != "merpo" else "MerPO" for code in OFFLINE_META_RL},
     **{code: m.title for code, m in methods().items() if m is not PLDMM},
 }
 
@@ -231,6 +243,62 @@ class _Decider:
                 out.append(Comparison(label, statistic, seeds, effects, threshold, False))
         return out
 
+    def gated(self, method: str, seed: int, task: str) -> tuple[float, bool] | None:
+        """C6's gate: ``method``'s mean return on ``task`` where it beats its zero-action
+        floor by more than the floor's spread, else the floor's mean; and whether it passed."""
+        get = self.values.get
+        mean = get((*self.where, method, "", "return"), {}).get(seed, {}).get(task)
+        floor = get((*self.where, method + FLOOR, "", "return"), {}).get(seed, {}).get(task)
+        spread = get((*self.where, method + FLOOR, "", "spread"), {}).get(seed, {}).get(task)
+        if mean is None or floor is None or spread is None:
+            return None
+        passed = mean - floor > spread
+        return (mean if passed else floor), passed
+
+    def c6(self) -> tuple[list[Comparison], str]:
+        """PLDMM + COMBO's gated return above each offline meta-RL baseline's, per group, and
+        the floor note when no method passed the gate anywhere."""
+        a = "pldmm_combo"
+        rivals = [b for b in OFFLINE_META_RL if self.has(b, "", "return")]
+        if not (self.has(a, "", "return") and rivals):
+            return [], ""
+        out, passed, best = [], False, None
+        for b in rivals:
+            for g, tasks in self.groups.items():
+                if not tasks:
+                    continue
+                seeds, effects = [], []
+                for seed in sorted(self.values.get((*self.where, a, "", "return"), {})):
+                    pairs = [
+                        (self.gated(a, seed, t), self.gated(b, seed, t)) for t in sorted(tasks)
+                    ]
+                    if any(x is None or y is None for x, y in pairs):
+                        continue
+                    seeds.append(seed)
+                    effects.append(statistics.fmean(x[0] - y[0] for x, y in pairs))  # type: ignore[index]
+                    passed |= any(x[1] or y[1] for x, y in pairs)  # type: ignore[index]
+                label = f"{_name(a, '')} vs {_name(b, '')} (gated return), {g}"
+                out.append(Comparison(label, "gated return difference", tuple(seeds),
+                                      tuple(effects), 0.0, False))  # fmt: skip
+        for m in (a, *rivals):  # the closest any method came to its floor, for the note
+            for seed, by_task in self.values.get((*self.where, m, "", "return"), {}).items():
+                for task, mean in by_task.items():
+                    gate = self.gated(m, seed, task)
+                    floor = self.values[(*self.where, m + FLOOR, "", "return")][seed].get(task)
+                    if (
+                        gate is not None
+                        and floor is not None
+                        and (best is None or mean - floor > best[0])
+                    ):
+                        best = (mean - floor, m, seed, task, mean, floor)
+        if passed or best is None:
+            return out, ""
+        margin, m, seed, task, mean, floor = best
+        note = (f"no method beats the zero-action policy by more than its spread on any test "
+                f"task and seed; the closest: {_name(m, '')} on {task} (seed {seed}), return "
+                f"{mean:.4g} against the zero-action policy's {floor:.4g}")  # fmt: skip
+        return out, note
+
 
 def _positive(x: object) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
@@ -259,6 +327,7 @@ def decide(rows: list[dict], found: Sequence[rp.Run] = ()) -> list[ClaimResult]:
         c4 = d.error(pl, ("pldmm", "beta=0"))
         c4 += [c for v in ("beta=0.2", "beta=0.6", "beta=1") for c in d.error(pl, ("pldmm", v))]
         c5 = d.ret(("pldmm_ppo", ""), pl, _relative, C5_MARGIN, "relative return difference")
+        c6, floor = d.c6()
         out += [
             ClaimResult("C1", name, "PLDMM predicts unseen dynamics better than CaDM and "
                         "PerSim, and plans higher returns with them", tuple(c1)),
@@ -270,11 +339,15 @@ def decide(rows: list[dict], found: Sequence[rp.Run] = ()) -> list[ClaimResult]:
                         tuple(c4)),
             ClaimResult("C5", name, "PLDMM + PPO is comparable to or better than PLDMM with "
                         "MPC", tuple(c5)),
+            ClaimResult("C6", name, "PLDMM + COMBO beats FOCAL, MACAW and MerPO (offline "
+                        "meta-RL, Figs. 3-4)", tuple(c6), floor),
             ClaimResult("C7", name, "The latents encode the task", latent[("C7", where)]),
             ClaimResult("C8", name, "Each test task's own latents predict it best",
                         latent[("C8", where)]),
         ]  # fmt: skip
-    return [c for c in out if c.verdict != "not run"]  # a claim with no paired seed at all
+    return [
+        c for c in out if c.verdict != "not run" or c.floor
+    ]  # a claim with no paired seed at all
     # is not listed (its comparisons that ran nowhere stay listed beside those that ran)
 
 

@@ -45,6 +45,7 @@ import statistics
 from collections import defaultdict
 from dataclasses import dataclass, field
 
+from pldmm.engine.cache import OMRL_CODES
 from pldmm.engine.errors import PipelineError
 from pldmm.lake.errors import LakeError, MissingArtifactError
 from pldmm.lake.store import Artifact, Lake
@@ -108,7 +109,9 @@ class Run:
     seed: int | None
     train: Artifact | None
     adapt: Artifact | None
-    policies: dict[str, Artifact] = field(default_factory=dict)  # ppo / combo
+    # ppo / combo (trained in this run's personalized models), and the offline meta-RL
+    # baselines trained on the same data with the same seed (focal / macaw / merpo)
+    policies: dict[str, Artifact] = field(default_factory=dict)
 
 
 def _variant(length: int | None, beta: float | None) -> str:
@@ -136,12 +139,15 @@ def runs(
 ) -> list[Run]:
     """The evaluate artifacts of ``lake`` (only those in ``keys`` if given), with their inputs;
     a malformed one is named in ``skipped`` (if given, else refused) and left out."""
-    policies: dict[tuple[str, str], Artifact] = {}
+    policies: dict[tuple, Artifact] = {}
     for art in lake.list("policies"):
-        stage = art.manifest.get("inputs", {}).get("stage")
-        adapt = art.manifest.get("inputs", {}).get("upstream", {}).get("adapt")
-        if stage in ("ppo", "combo") and adapt:
-            policies[(stage, adapt)] = art
+        inputs = art.manifest.get("inputs", {})
+        stage, upstream = inputs.get("stage"), inputs.get("upstream", {})
+        if stage in ("ppo", "combo") and upstream.get("adapt"):
+            policies[(stage, upstream["adapt"])] = art
+        elif stage in OMRL_CODES and upstream.get("collect"):  # keyed by its data and seed
+            seed = inputs.get("config", {}).get("seed")
+            policies[(stage, upstream["collect"], seed)] = art
     out = []
     for art in lake.list("evals"):
         if keys is not None and art.key not in keys:
@@ -155,7 +161,7 @@ def runs(
     return out
 
 
-def _run(lake: Lake | LakeSet, art: Artifact, policies: dict[tuple[str, str], Artifact]) -> Run:
+def _run(lake: Lake | LakeSet, art: Artifact, policies: dict[tuple, Artifact]) -> Run:
     setting, data = setting_of(lake, art)
     adapt_key = art.manifest["inputs"]["upstream"].get("adapt")
     adapt = _get(lake, "adapted", adapt_key)
@@ -169,6 +175,9 @@ def _run(lake: Lake | LakeSet, art: Artifact, policies: dict[tuple[str, str], Ar
     found = {s: policies[s, adapt_key] for s in ("ppo", "combo") if (s, adapt_key) in policies}
     variant = _variant(length, beta)
     seed = train_cfg.get("seed")
+    collect_key = adapt.manifest["inputs"]["upstream"].get("collect") if adapt else None
+    found |= {c: policies[c, collect_key, seed] for c in OMRL_CODES
+              if (c, collect_key, seed) in policies}  # fmt: skip
     return Run(art, setting, data, method, variant, length, beta, seed, train, adapt, found)
 
 
@@ -238,10 +247,7 @@ def readable(found: list[Run], skipped: list[str] | None) -> tuple[list[Run], li
 
 def _rows_of(run: Run) -> list[dict]:
     rows: list[dict] = []
-    policy_rows = {
-        stage: {r["task_id"]: r for r in (_json(art, "results.json") or [])}
-        for stage, art in run.policies.items()
-    }
+    policy_rows = {stage: _policy_rows(art) for stage, art in run.policies.items()}
     readings = _paper_readings(run)
     created = run.evaluate.manifest.get("created")
     # §5.3's episodes behind every error row
@@ -275,10 +281,29 @@ def _rows_of(run: Run) -> list[dict]:
             rows.append(_row(base, method, "prediction_error_reading", s, None, errors))
         for stage, by_task in policy_rows.items():
             row = by_task.get(r["task_id"], {})
-            if isinstance(p := row.get(f"{stage}_return"), dict):
-                returns = row.get(f"{stage}_returns", [])
-                rows.append(_row(base, f"{run.method}_{stage}", "return", p, returns, errors))
+            # PLDMM + PPO / COMBO are "pldmm_ppo" / "pldmm_combo"; a baseline is its own code
+            method = stage if stage in OMRL_CODES else f"{run.method}_{stage}"
+            # the offline meta-RL stages keep no per-episode returns: their eval_episodes
+            episodes = _policy_episodes(run.policies[stage]) if stage in OMRL_CODES else None
+            if isinstance(p := row.get(f"{stage}_return", row.get("policy_return")), dict):
+                returns = row.get(f"{stage}_returns", [] if stage not in OMRL_CODES else None)
+                rows.append(_row(base, method, "return", p, returns, episodes))
+            if isinstance(z := row.get("zero_action_return"), dict):  # C6's floor
+                rows.append(_row(base, f"{method}:zero_action", "return", z, None, episodes))
     return rows
+
+
+def _policy_rows(art: Artifact) -> dict[str, dict]:
+    """A policy artifact's results by test task (a list of rows, or ``{"results": [...]}``)."""
+    doc = _json(art, "results.json") or []
+    return {r["task_id"]: r for r in (doc["results"] if isinstance(doc, dict) else doc)}
+
+
+def _policy_episodes(art: Artifact) -> int | None:
+    """The true-env episodes behind an offline meta-RL stage's final return and floor (its
+    ``eval_episodes`` per test task)."""
+    cfg = art.manifest.get("inputs", {}).get("config", {})
+    return cfg.get("eval_episodes")
 
 
 def _row(base: dict, method: str, metric: str, summary: dict, returns, errors: int | None) -> dict:

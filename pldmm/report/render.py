@@ -350,6 +350,8 @@ def _claims_markdown(claims: list[cl.ClaimResult], level: int) -> list[str]:
         lines.append("| " + " | ".join(_md(x) for x in cells) + " |")
     for c in claims:
         lines += ["", f"{h}# {_md(c.code)}, {_md(c.setting)}: {c.verdict}", "", _md(c.text), ""]
+        if c.floor:  # C6 with no method above the zero-action policy: why, with the numbers
+            lines += [f"*floor*: {_md(c.floor)}.", ""]
         lines += [
             "| " + " | ".join(COMPARISON_COLUMNS) + " |",
             "|---" * len(COMPARISON_COLUMNS) + "|",
@@ -395,6 +397,8 @@ def _claims_html(claims: list[cl.ClaimResult]) -> list[str]:
     parts.append("</table>")
     for c in claims:
         parts.append(f"<h3>{e(c.code)}, {e(c.setting)}: {e(c.verdict)}</h3>")
+        if c.floor:
+            parts.append(f"<p class='floor'><em>floor</em>: {e(c.floor)}.</p>")
         parts.append(
             "<table class='claims'><tr>"
             + "".join(f"<th>{e(h)}</th>" for h in COMPARISON_COLUMNS)
@@ -442,6 +446,7 @@ td.worse { background: #fbdcdc; } td.notrun { color: #999; }
 td.close { background: #e8f0ff; } td.differs { background: #fde9c8; }
 td.holds { background: #d7f5d7; } td.fails { background: #fbdcdc; }
 td.inconclusive { background: #f3f3d8; }
+td.floor { background: #e4e4e4; }
 figure { display: inline-block; margin: 0.5em; } figcaption { font-size: 12px; }
 .summary { font-size: 15px; padding: 0.5em; background: #f5f5f5; }
 """

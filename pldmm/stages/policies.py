@@ -29,7 +29,15 @@ from pldmm_offline.adaptation import Personalized
 from pldmm_offline.combo import COMBO, actors_act, train_combos
 from pldmm_offline.data import Transitions
 from pldmm_offline.device import to_cpu
-from pldmm_offline.evaluation import Policy, Run, Summary, episode_returns, runs_returns, stateless
+from pldmm_offline.evaluation import (
+    Policy,
+    Run,
+    Summary,
+    episode_returns,
+    runs_returns,
+    stateless,
+    zero_action,
+)
 from pldmm_offline.families import TaskFamily
 from pldmm_offline.offpolicy import Batch as ComboBatch
 from pldmm_offline.omrl.protocol import Resumable
@@ -227,8 +235,12 @@ def stage_combo(ctx: StageContext, w: ArtifactWriter) -> None:
         for i, t in enumerate(tasks)
     ]
     final = returns_together(ctx, runs, lambda owner: actors_act(combos, owner))
+    # the floor of C6's gate: doing nothing, on the same episodes
+    floor = returns_together(ctx, runs, lambda owner: zero_action(space.low, space.high))
     results = []
-    for task, combo, curve, returns in zip(tasks, combos, curves, final, strict=True):
+    for task, combo, curve, returns, still in zip(
+        tasks, combos, curves, final, floor, strict=True
+    ):
         per_repeat = returns.reshape(ev.mpc_repeats, episodes)
         results.append(
             {
@@ -236,13 +248,14 @@ def stage_combo(ctx: StageContext, w: ArtifactWriter) -> None:
                 "params": task["params"],
                 "combo_return": Summary.of(per_repeat.mean(axis=1)).to_dict(),
                 "combo_returns": per_repeat.tolist(),
+                "zero_action_return": Summary.of(still).to_dict(),  # over the same episodes
                 "learning_curve": curve,
                 "combo_curve": curve_points(curve),
                 "model_transitions_dropped": combo.dropped,
             }
         )
     w.file("results.json").write_text(json.dumps(results, indent=2))
-    keep = ("task_id", "combo_return", "combo_curve")
+    keep = ("task_id", "combo_return", "combo_curve", "zero_action_return")
     w.metrics = {"results": [{k: r[k] for k in keep} for r in results]}
 
 
@@ -325,16 +338,26 @@ def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
     for i, (t, b) in enumerate(test):
         c = curves[t["task_id"]]
         zero = returns_of(i, t["params"], method.unadapted(b))
+        still = episode_returns(  # C6's floor: doing nothing, on the final point's episodes
+            fam,
+            t["params"],
+            zero_action(space.low, space.high),
+            cfg.eval_episodes,
+            seed_for(cfg.seed, i, 3),
+            ctx.spec.evaluate.max_episode_steps or None,
+            device=ctx.device,
+        )
         results.append(
             {
                 "task_id": t["task_id"],
                 "params": t["params"],
                 "policy_return": {"mean": c[-1][1], "std": c[-1][2]},
                 "zero_shot_return": {"mean": float(np.mean(zero)), "std": float(np.std(zero))},
+                "zero_action_return": Summary.of(still).to_dict(),
                 "curve": c,
             }
         )
     doc = {"pretrain_losses": pre_losses, "results": results}
     w.file("results.json").write_text(json.dumps(doc))
-    keep = ("task_id", "policy_return", "zero_shot_return", "curve")
+    keep = ("task_id", "policy_return", "zero_shot_return", "zero_action_return", "curve")
     w.metrics = {"results": [{k: r[k] for k in keep} for r in results]}
