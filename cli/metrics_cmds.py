@@ -11,7 +11,7 @@ from rich.table import Table
 
 from pldmm.engine.cache import plan
 from pldmm.engine.errors import PipelineError
-from pldmm.engine.spec import load_spec
+from pldmm.engine.spec import load_spec, named_file
 from pldmm.lake.remote import open_lake
 from pldmm.lake.store import Artifact, Lake
 from pldmm.report.metrics import artifact_readings, fit_to_paper, paper_rows, setting_of
@@ -21,9 +21,11 @@ from .common import DEFAULT_LAKE, LakeOpt, SetOpt, app, guarded, out, print_json
 
 
 def _evaluate_artifact(lake: Lake, target: str, overrides: list[str]) -> Artifact:
-    """The evaluate artifact named by a key (prefix) or by a pipeline file's evaluate key."""
-    if target.endswith(".toml") or os.path.isfile(target):
-        key = plan(load_spec(target, overrides))["evaluate"].key
+    """The evaluate artifact named by a key (prefix) or by a pipeline file's evaluate key (a
+    path, or a built-in pipeline's name)."""
+    path = named_file(target)
+    if path is not None:
+        key = plan(load_spec(path, overrides))["evaluate"].key
         if not lake.exists("evals", key):
             raise PipelineError(f"the pipeline's evaluate artifact {key} is not in the lake")
         return lake.get("evals", key)

@@ -7,10 +7,9 @@ from typing import Annotated
 
 import typer
 
-from pldmm.engine.cache import plan
 from pldmm.engine.errors import PipelineError
-from pldmm.engine.spec import load_spec
-from pldmm.engine.sweep import load_sweep
+from pldmm.engine.evidence import planned_keys
+from pldmm.engine.spec import named_file
 from pldmm.lake.remote import open_lake
 from pldmm.lake.union import read_lakes
 from pldmm.report.render import build
@@ -19,22 +18,16 @@ from .common import DEFAULT_LAKE, app, guarded
 
 
 def _keys(files: list[Path]) -> tuple[set[str], set[str]] | tuple[None, None]:
-    """The evaluate and collect keys of the named pipelines and sweeps (None: every one)."""
+    """The evaluate and collect keys of the named pipelines and sweeps (paths, or built-in
+    names such as ``claims``; None: every one)."""
     if not files:
         return None, None
     evals, datasets = set(), set()
     for f in files:
-        try:
-            text = f.read_text()
-        except OSError as e:
-            raise PipelineError(f"cannot read {str(f)!r}: {e}") from None
-        specs = (
-            [c.spec for c in load_sweep(f).cells]
-            if text.lstrip().startswith("[sweep]") or "\n[sweep]" in text
-            else [load_spec(f)]
-        )
-        for spec in specs:
-            keys = plan(spec)
+        path = named_file(f)
+        if path is None or not path.is_file():
+            raise PipelineError(f"{str(f)!r}: no such pipeline or sweep file")
+        for keys in planned_keys(path):
             evals.add(keys["evaluate"].key)
             datasets |= {k.key for s, k in keys.items() if s.partition(":")[0] == "collect"}
     return evals, datasets

@@ -144,3 +144,9 @@ def test_a_name_finds_a_built_in_file_and_a_path_never_does(tmp_path, monkeypatc
         load_spec("./quickstart.toml")
     with pytest.raises(PipelineError, match=r"not found \(built-in pipelines: .*quickstart"):
         load_spec("no_such_pipeline")
+    # report, metrics and lake publish/restore: a file, a built-in name, or else a key
+    from pldmm.engine.spec import named_file
+
+    assert named_file("claims") == ROOT / "pipelines" / "sweeps" / "claims.toml"
+    assert named_file("quickstart") == ROOT / "pipelines" / "quickstart.toml"
+    assert named_file("8545d843d967") is None  # an artifact key's prefix

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from pldmm.engine.cache import StageKey, plan
 from pldmm.engine.errors import PipelineError
-from pldmm.engine.spec import load_spec
+from pldmm.engine.spec import load_spec, named_file
 from pldmm.engine.sweep import load_sweep
 from pldmm.lake.errors import MissingArtifactError
 from pldmm.lake.publish import Copied, PublishRule, publish, restore
@@ -43,8 +43,8 @@ def resolve(lake: Lake, targets: list[str]) -> list[Artifact]:
         raise PipelineError("name what to publish: artifact keys, pipeline files or sweep files")
     out: dict[str, Artifact] = {}
     for t in targets:
-        path = Path(t)
-        if t.endswith(".toml") or path.is_file():
+        path = named_file(t)  # a file, or a built-in pipeline's or sweep's name
+        if path is not None:
             if not path.is_file():
                 raise PipelineError(f"{t!r}: no such pipeline or sweep file")
             for keys in planned_keys(path):

@@ -433,6 +433,20 @@ def find_file(target: str | os.PathLike[str], what: str = "pipeline") -> Path:
     raise PipelineError(f"{what} file {str(path)!r} not found (built-in {what}s: {names})")
 
 
+def named_file(target: str | os.PathLike[str]) -> Path | None:
+    """The pipeline or sweep file that ``target`` names (a path, or a built-in pipeline's or
+    sweep's name: :func:`find_file`), or None where it names no file (an artifact key)."""
+    path = Path(target)
+    if path.exists() or str(target).endswith(".toml") or any(s in str(target) for s in "/\\"):
+        return path
+    for what in ("pipeline", "sweep"):
+        try:
+            return find_file(target, what)
+        except PipelineError:
+            continue
+    return None
+
+
 def load_spec(path: str | os.PathLike[str], overrides: typing.Sequence[str] = ()) -> PipelineSpec:
     """Read and check a pipeline file (a path, or a built-in pipeline's name such as
     ``quickstart``: :func:`find_file`); raise :class:`PipelineError` with one clear line."""
