@@ -12,6 +12,10 @@ It differs in two ways:
   later stage on another machine can reuse them). Every other file is listed in the manifest's
   ``published.left_out``; its entry in ``files`` keeps its size and sha256, so the manifest's
   digest is the source's. ``verify`` reports such files as *not published*, never as corrupt.
+* **No path of the publishing machine goes in**: an absolute path in a manifest's
+  ``provenance.command`` (the lake, a pipeline file) is written relative to the folder that
+  holds the published lake, the repository (:func:`portable_command`). Provenance is not part
+  of an artifact's identity, so its digest is unchanged.
 * **No stage runs on it**: its marker says ``"published": true`` and the pipelines refuse it
   (a stage would find a dataset without its transitions). :func:`restore` copies its
   *complete* artifacts into a working lake, where a rerun of the same pipelines or sweep finds
@@ -26,10 +30,13 @@ from __future__ import annotations
 
 import fnmatch
 import json
+import os
+import shlex
 import shutil
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 from .durable import TMP, fsync_tree, remove_tree, sha256_file, unique_name, write_bytes
 from .errors import LakeError, MissingArtifactError
@@ -117,6 +124,35 @@ class Copied:
     why: str = ""
 
 
+def portable_command(command: str, base: Path) -> str:
+    """``command`` with every absolute path argument (``/x/y`` or ``--opt=/x/y``) written
+    relative to ``base``; a path outside ``base`` keeps only its last part."""
+
+    def portable(arg: str) -> str:
+        opt, eq, value = arg.partition("=") if arg.startswith("-") else ("", "", arg)
+        if not os.path.isabs(value):
+            return arg
+        path, root = Path(value), base.resolve()
+        rel = os.path.relpath(path, root) if path.is_relative_to(root) else path.name
+        return f"{opt}{eq}{rel}"
+
+    try:
+        args = shlex.split(command)
+    except ValueError:  # not a shell line: leave it as it was recorded
+        return command
+    return shlex.join(portable(a) for a in args)
+
+
+def _portable(manifest: dict, base: Path) -> dict:
+    prov = manifest.get("provenance")
+    if isinstance(prov, dict) and isinstance(prov.get("command"), str):
+        return {
+            **manifest,
+            "provenance": {**prov, "command": portable_command(prov["command"], base)},
+        }
+    return manifest
+
+
 def _copy(src: Artifact, dst: Lake, keep, note: dict | None, whole: bool = False) -> Copied:
     """Copy ``src`` into ``dst`` under its own kind and key: the files ``keep`` accepts, each
     re-hashed against the manifest while copied, then the manifest, then one rename (the
@@ -150,6 +186,8 @@ def _copy(src: Artifact, dst: Lake, keep, note: dict | None, whole: bool = False
                     raise LakeError(f"{src.kind}/{src.key}/{name} changed while it was copied")
                 size += entry["bytes"]
             manifest = dict(src.manifest)
+            if note is not None:  # into a published lake: no path of this machine
+                manifest = _portable(manifest, dst.root.parent)
             manifest.pop("published", None)
             if out:
                 manifest["published"] = {"left_out": out, **(note or {})}

@@ -215,3 +215,19 @@ def test_a_working_lake_refuses_a_copied_partial_artifact_and_nothing_is_made_in
     (partial.path / MANIFEST).write_text(json.dumps(manifest))
     res = _cli("lake", "verify", "--lake", str(dst.root))
     assert res.exit_code == 1 and "published note is malformed" in res.output
+
+
+def test_a_published_manifest_names_no_path_of_the_publishing_machine(source, tmp_path):
+    """An absolute path in a manifest's provenance command (here the lake's) is written
+    relative to the folder of the published lake; the digest is the source's."""
+    src = Lake(source)
+    ev = src.list("evals")[0]
+    manifest = json.loads((ev.path / MANIFEST).read_text())
+    manifest["provenance"]["command"] = f"pldmm run /elsewhere/p.toml --lake {source} -q"
+    (ev.path / MANIFEST).write_text(json.dumps(manifest))
+    dst = open_published(tmp_path / "results")  # beside source: tmp_path/work
+    publish(src, dst, [src.get("evals", ev.key)])
+    got = dst.get("evals", ev.key)
+    assert got.manifest["provenance"]["command"] == "pldmm run p.toml --lake work -q"
+    assert got.digest == src.get("evals", ev.key).digest
+    assert str(tmp_path) not in (got.path / MANIFEST).read_text()
