@@ -451,14 +451,20 @@ def load_spec(path: str | os.PathLike[str], overrides: typing.Sequence[str] = ()
     """Read and check a pipeline file (a path, or a built-in pipeline's name such as
     ``quickstart``: :func:`find_file`); raise :class:`PipelineError` with one clear line."""
     path = find_file(path)
+    doc = read_toml_file(path, "pipeline file")
+    return spec_from_dict(doc, overrides, default_name=path.stem)
+
+
+def read_toml_file(path: Path, what: str) -> dict:
+    """A pipeline, sweep or base file (``what`` names it in errors), read by the one TOML
+    reader (:func:`parse_toml`, its caps included); one :class:`PipelineError` line if not."""
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise PipelineError(f"pipeline file {str(path)!r} not found") from None
+        raise PipelineError(f"{what} {str(path)!r} not found") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise PipelineError(f"cannot read pipeline file {str(path)!r}: {e}") from None
-    doc = parse_toml(text, f"pipeline file {str(path)!r}")
-    return spec_from_dict(doc, overrides, default_name=path.stem)
+        raise PipelineError(f"cannot read {what} {str(path)!r}: {e}") from None
+    return parse_toml(text, f"{what} {str(path)!r}")
 
 
 def spec_from_dict(

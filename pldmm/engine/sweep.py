@@ -66,7 +66,7 @@ from pldmm.engine.spec import (
     SECTIONS,
     PipelineSpec,
     find_file,
-    parse_toml,
+    read_toml_file,
     spec_from_dict,
 )
 from pldmm.lake.limits import limit
@@ -107,17 +107,6 @@ def _merge(base: dict, over: dict) -> dict:
         else:
             out[section] = copy.deepcopy(table)
     return out
-
-
-def _read_toml(path: Path, what: str) -> dict:
-    """A sweep or base file, read by the pipelines' one TOML reader (its caps included)."""
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise PipelineError(f"{what} {str(path)!r} not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise PipelineError(f"cannot read {what} {str(path)!r}: {e}") from None
-    return parse_toml(text, f"{what} {str(path)!r}")
 
 
 def _seeded_sections(doc: dict) -> list[str]:
@@ -169,7 +158,7 @@ def load_sweep(path: str | Path) -> Sweep:
     """Read a sweep file (a path, or a built-in sweep's name such as ``claims``) and expand
     it into cells; :class:`PipelineError` on bad input."""
     path = find_file(path, "sweep")
-    doc = _read_toml(path, "sweep file")
+    doc = read_toml_file(path, "sweep file")
     unknown = sorted(set(doc) - {"sweep", "base", "axes", "grids", "cells"})
     if unknown:
         raise PipelineError(
@@ -225,7 +214,7 @@ def load_sweep(path: str | Path) -> Sweep:
                 if "setting" not in values:
                     raise PipelineError(f"base {template!r} needs a setting axis or cell value")
                 base_path = template.replace("{setting}", str(values["setting"]))
-            base_doc = _read_toml(path.parent / base_path, "base pipeline")
+            base_doc = read_toml_file(path.parent / base_path, "base pipeline")
         cell_doc = _merge(base_doc, inline)
         for axis, value in values.items():
             cell_doc = _apply(cell_doc, axis, value, template)
