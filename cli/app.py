@@ -18,7 +18,7 @@ from rich.table import Table
 
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
-from pldmm.engine.spec import load_spec
+from pldmm.engine.spec import load_spec, named_file
 from pldmm.lake.remote import open_lake
 from pldmm.stages import check_stage, make_context, run_stage
 from pldmm_offline.families import PluginError, list_families, load_plugin_families
@@ -191,7 +191,8 @@ def ppo(
 ) -> None:
     """Train PPO inside each test task's personalized model and evaluate it in the true env; or,
     given a `pldmm personalize` key, PPO inside that model (--set ppo.timesteps=...)."""
-    if target.endswith(".toml") or Path(target).is_file():
+    if (path := named_file(target)) is not None:
+        target = str(path)
         if reward is not None:
             raise PipelineError(
                 "--reward is for a personalized model; a pipeline uses its family's"

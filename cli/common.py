@@ -52,7 +52,11 @@ SetOpt = Annotated[
     typer.Option("--set", help="Override a config value: section.key=value (repeatable)."),
 ]
 PipelineArg = Annotated[
-    Path, typer.Argument(help="Pipeline file (TOML), e.g. pipelines/quickstart.toml.")
+    Path,
+    typer.Argument(
+        help="Pipeline file (TOML), e.g. pipelines/quickstart.toml, or a built-in pipeline's "
+        "name, e.g. quickstart."
+    ),
 ]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output on stderr.")]
 

@@ -38,7 +38,9 @@ def _evaluate_artifact(lake: Lake, target: str, overrides: list[str]) -> Artifac
 @app.command()
 @guarded
 def metrics(
-    target: Annotated[str, typer.Argument(help="An evaluate artifact's key or a pipeline file.")],
+    target: Annotated[
+        str, typer.Argument(help="An evaluate artifact's key, a pipeline file or a built-in name.")
+    ],
     lake: LakeOpt = DEFAULT_LAKE,
     paper: Annotated[
         Path | None,

@@ -19,7 +19,9 @@ from .common import DEFAULT_LAKE, LakeOpt, guarded, lake_app
 
 Targets = Annotated[
     list[str] | None,
-    typer.Argument(help="Artifact keys (or unique prefixes), pipeline files or sweep files."),
+    typer.Argument(
+        help="Artifact keys (or unique prefixes), pipeline or sweep files, or built-in names."
+    ),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document.")]
 

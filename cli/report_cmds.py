@@ -38,7 +38,10 @@ def _keys(files: list[Path]) -> tuple[set[str], set[str]] | tuple[None, None]:
 def report(
     files: Annotated[
         list[Path] | None,
-        typer.Argument(help="Pipeline or sweep files whose results to report (default: all)."),
+        typer.Argument(
+            help="Pipeline or sweep files (or built-in names) whose results to report "
+            "(default: all)."
+        ),
     ] = None,
     lakes: Annotated[
         list[str] | None,

@@ -29,7 +29,7 @@ from pldmm.engine.cache import family_identity, stage_key
 from pldmm.engine.cache import plan as plan_keys
 from pldmm.engine.context import model_from_artifact, seed_for
 from pldmm.engine.errors import PipelineError
-from pldmm.engine.spec import load_spec
+from pldmm.engine.spec import load_spec, named_file
 from pldmm.lake.errors import LakeError, MissingArtifactError
 from pldmm.lake.store import Artifact, Lake
 from pldmm.lake.tensors import load_pt
@@ -84,9 +84,10 @@ def method_of(art: Artifact, code: str | None = None) -> TaskInference:
 
 
 def train_artifact(lake: Lake, model: str, overrides=()) -> tuple[Artifact, str]:
-    """``(train artifact, family name)`` of ``model``: a pipeline file or a model key."""
-    if model.endswith(".toml") or Path(model).is_file():
-        spec = load_spec(model, overrides)
+    """``(train artifact, family name)`` of ``model``: a pipeline file (or a built-in
+    pipeline's name) or a model key."""
+    if (path := named_file(model)) is not None:
+        spec = load_spec(path, overrides)
         k = plan_keys(spec)["train"]
         try:
             return lake.get(k.kind, k.key), spec.family
