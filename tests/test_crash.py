@@ -36,6 +36,8 @@ def _pldmm(*args: str) -> subprocess.Popen:
 
 
 def _check_lake(lake: Path) -> None:
+    if not lake.exists():  # killed before it made the lake (under load, while importing):
+        return  # nothing was written, which is consistent; the rerun makes it
     r = runner.invoke(app, ["lake", "verify", "--lake", str(lake)])
     assert r.exit_code == 0, r.output
     for kind in KINDS:  # every folder named by a key is a complete artifact
