@@ -42,11 +42,18 @@ def _report(done: list[Copied], as_json: bool, extra: dict) -> None:
         return
     count = {s: sum(c.status == s for c in done) for s in ("copied", "present", "skipped")}
     gone = sum(len(c.left_out) for c in done if c.status == "copied")
+    copied = sum(c.bytes for c in done if c.status == "copied")
     typer.echo(
-        f"{count['copied']} copied ({sum(c.bytes for c in done) / 1e6:.2f} MB, {gone} files "
+        f"{count['copied']} copied ({copied / 1e6:.2f} MB, {gone} files "
         f"left out by the size rule), {count['present']} already there, "
         f"{count['skipped']} skipped (payload not published)"
     )
+    if work := [c for c in done if c.status == "work"]:
+        typer.echo(
+            f"{len(work)} unfinished stages' resumable state "
+            f"({sum(c.bytes for c in work) / 1e6:.2f} MB): "
+            + ", ".join(f"{c.kind}/{c.key[:12]}" for c in work)
+        )
     for k, v in extra.items():
         typer.echo(f"{k}: {v}")
 
@@ -62,17 +69,26 @@ def lake_publish(
     max_file_mb: Annotated[
         float, typer.Option("--max-file-mb", help="Keep other files up to this size.")
     ] = 2.0,
+    work: Annotated[
+        bool,
+        typer.Option(
+            "--work",
+            help="Also the checkpoints and finished units of the files' unfinished stages "
+            "(a run under way), so that the next machine resumes them after restore.",
+        ),
+    ] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Copy what TARGETS name, and everything upstream, into the published lake --to: every
     file the report and `pldmm metrics` read, other files up to --max-file-mb; the rest is
-    listed in the manifest as left out. Runs no stage."""
+    listed in the manifest as left out. With --work, also the resumable state of the stages
+    they plan that have not finished. Runs no stage."""
     if max_file_mb < 0:
         raise PipelineError("--max-file-mb must be >= 0")
     src = open_lake(lake, create=False)
     dst = open_published(to)
     rule = PublishRule(max_file_bytes=int(max_file_mb * 1024 * 1024))
-    done = publish_targets(src, dst, list(targets or []), rule)
+    done = publish_targets(src, dst, list(targets or []), rule, work)
     size = folder_bytes(dst.root)
     _report(done, as_json, {"published_bytes": size, "budget_bytes": BUDGET_BYTES})
     if size > BUDGET_BYTES:
@@ -94,7 +110,8 @@ def lake_restore(
     as_json: JsonOpt = False,
 ) -> None:
     """Copy the complete artifacts of a published lake (all, or what TARGETS name) into the
-    working lake --lake, so that rerunning the same pipelines or sweeps resumes there."""
+    working lake --lake, and the published state of unfinished stages, so that rerunning the
+    same pipelines or sweeps resumes there."""
     src = Lake(source, create=False)
     if not is_published(src):
         raise PipelineError(f"{str(source)!r} is not a published lake")

@@ -16,6 +16,11 @@ It differs in two ways:
   ``provenance.command`` (the lake, a pipeline file) is written relative to the folder that
   holds the published lake, the repository (:func:`portable_command`). Provenance is not part
   of an artifact's identity, so its digest is unchanged.
+* **Unfinished stages travel as their resumable state** when asked (:func:`publish_work`): the
+  complete checkpoints and units under ``_work/<kind>/<key>/`` of a key that is not committed
+  yet, each re-hashed against its pointer or seal (:meth:`~pldmm.lake.work.WorkArea.copy_complete`),
+  so a long stage killed by the end of a session resumes on the next machine. A key's published
+  work goes once its artifact is published.
 * **No stage runs on it**: its marker says ``"published": true`` and the pipelines refuse it
   (a stage would find a dataset without its transitions). :func:`restore` copies its
   *complete* artifacts into a working lake, where a rerun of the same pipelines or sweep finds
@@ -38,11 +43,21 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from .durable import TMP, fsync_tree, remove_tree, sha256_file, unique_name, write_bytes
+from .durable import (
+    TMP,
+    TRASH,
+    fsync_path,
+    fsync_tree,
+    remove_tree,
+    sha256_file,
+    unique_name,
+    write_bytes,
+)
 from .errors import LakeError, MissingArtifactError
 from .names import KEY, inside
 from .store import KINDS, MANIFEST, MARKER, SCHEMA_VERSION, Artifact, Lake
 from .store import not_published as left_out
+from .work import WorkArea
 
 ALWAYS = ("*.json", "errors/*.npz", "latents.pt")  # what the report and `metrics` read
 MAX_FILE_BYTES = 2 * 1024 * 1024
@@ -118,7 +133,7 @@ class Copied:
 
     kind: str
     key: str
-    status: str  # "copied" | "present" | "skipped"
+    status: str  # "copied" | "present" | "skipped" | "work" (an unfinished stage's state)
     bytes: int
     left_out: tuple[str, ...] = ()
     why: str = ""
@@ -236,4 +251,95 @@ def restore(src: Lake, dst: Lake, artifacts: Iterable[Artifact] | None = None) -
             continue
         copied = _copy(art, dst, lambda name, entry: True, None, whole=True)
         out.append(copied)
+    return out
+
+
+def _put_work(src: Path, dst: Lake, kind: str, key: str, replace: bool) -> int:
+    """Copy the complete entries of the work folder ``src`` into ``dst``'s ``_work/kind/key``
+    through a temporary folder and one rename (the previous state, if ``replace``, goes to the
+    trash first); 0 when nothing complete was there (and nothing is written)."""
+    folder = dst.root / "_work" / kind
+    folder.mkdir(parents=True, exist_ok=True)
+    final, tmp = folder / key, folder / unique_name(TMP, key)
+    tmp.mkdir()
+    try:
+        size = WorkArea(src).copy_complete(tmp)
+        if size == 0:
+            remove_tree(tmp)
+            return 0
+        fsync_tree(tmp)
+        if final.exists():
+            if not replace:
+                remove_tree(tmp)
+                return 0
+            trash = folder / unique_name(TRASH, key)
+            os.rename(final, trash)
+            os.rename(tmp, final)
+            remove_tree(trash)
+        else:
+            os.rename(tmp, final)
+        fsync_path(folder)
+    except BaseException:
+        remove_tree(tmp)
+        raise
+    return size
+
+
+def published_work(lake: Lake) -> list[tuple[str, str]]:
+    """``(kind, key)`` of every key folder under ``lake``'s ``_work/`` (symlinks, stray
+    files and other names are not keys' folders and are not listed)."""
+    out = []
+    for kind in KINDS:
+        folder = lake.root / "_work" / kind
+        if folder.is_dir() and not folder.is_symlink():
+            out += [
+                (kind, p.name)
+                for p in sorted(folder.iterdir())
+                if KEY.fullmatch(p.name) and p.is_dir() and not p.is_symlink()
+            ]
+    return out
+
+
+def publish_work(src: Lake, dst: Lake, refs: Iterable[tuple[str, str]]) -> list[Copied]:
+    """Copy the resumable state of the unfinished stages ``refs`` (``(kind, key)`` that
+    ``src`` does not hold but has work for) into the published lake ``dst``, replacing what an
+    earlier publish left of them; then remove the published work of every key whose artifact
+    ``dst`` now holds. ``src``'s writers may be running: only complete entries are copied."""
+    if not is_published(dst):
+        raise LakeError(f"{dst.root} is not a published lake (open it with open_published)")
+    out = []
+    for kind, key in dict.fromkeys(refs):
+        if src.exists(kind, key) or dst.exists(kind, key) or not src.has_work(kind, key):
+            continue
+        with dst.lease(kind, key):
+            size = _put_work(src.work_dir(kind, key), dst, kind, key, replace=True)
+        if size:
+            out.append(Copied(kind, key, "work", size))
+    for kind, key in published_work(dst):
+        if dst.exists(kind, key):
+            with dst.lease(kind, key):
+                remove_tree(dst.root / "_work" / kind / key)
+    return out
+
+
+def restore_work(
+    src: Lake, dst: Lake, refs: Iterable[tuple[str, str]] | None = None
+) -> list[Copied]:
+    """Copy the published resumable state of unfinished stages (all, or those of ``refs``)
+    from ``src`` into the working lake ``dst``, where the next run of their stage resumes from
+    it. A key ``dst`` holds, or has work of its own for, is left as it is ("present")."""
+    if is_published(dst):
+        raise LakeError(f"{dst.root} is a published lake: restore into a working lake")
+    wanted = None if refs is None else set(refs)
+    out = []
+    for kind, key in published_work(src):
+        if wanted is not None and (kind, key) not in wanted:
+            continue
+        with dst.lease(kind, key):
+            if dst.exists(kind, key) or dst.has_work(kind, key):
+                out.append(Copied(kind, key, "present", 0))
+                continue
+            size = _put_work(src.root / "_work" / kind / key, dst, kind, key, replace=False)
+        if size:
+            out.append(Copied(kind, key, "work", size))
     return out

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -137,6 +138,25 @@ class WorkArea:
         fsync_path(path.parent)
         return path
 
+    # ----- sharing ----------------------------------------------------------------------
+    def copy_complete(self, dest: Path) -> int:
+        """Copy every complete entry of this area into the empty folder ``dest``: each sealed
+        unit, each sealed file unit, and each checkpoint with the file its pointer names, every
+        copy re-hashed against its seal or pointer. Temporary entries, symlinks, unsealed or
+        damaged entries and anything else are skipped: they are work to redo, not to share.
+        ``self`` is only read (its writer may be running: a checkpoint replaced mid-copy no
+        longer matches its pointer and is skipped). Returns the bytes copied.
+
+        Publishing and restoring unfinished stages (:mod:`pldmm.lake.publish`) use it in both
+        directions, so what comes from a published lake passes the same checks."""
+        size = 0
+        for rel, kind in _complete_entries(self.path):
+            try:
+                size += _COPY[kind](self.path, rel, dest)
+            except (OSError, ValueError, KeyError, TypeError, LakeError):
+                continue  # changed or damaged while read: not shared
+        return size
+
     # ----- checkpoints ------------------------------------------------------------------
     def _pointer(self, name: str) -> Path:
         return self.path / f"{check_file_name(name)}.json"
@@ -172,3 +192,86 @@ class WorkArea:
         for stale in self.path.glob(f"{name}.*.pt"):  # the previous checkpoint, and leftovers
             if stale.name != file:
                 stale.unlink(missing_ok=True)
+
+
+# ----- copying complete entries (WorkArea.copy_complete) ------------------------------------
+def _complete_entries(root: Path) -> Iterator[tuple[str, str]]:
+    """``(name, "unit" | "file" | "checkpoint")`` of every entry under ``root`` that has its
+    seal or pointer; temporary entries and symlinks are neither listed nor followed."""
+    if root.is_symlink() or not root.is_dir():
+        return
+    for dirpath, dirnames, filenames in os.walk(root):  # symlinked folders are not descended
+        here = Path(dirpath)
+        rel = here.relative_to(root)
+        if here != root and UNIT_SEAL in filenames:
+            dirnames.clear()
+            yield rel.as_posix(), "unit"
+            continue
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        names = set(filenames)
+        for f in sorted(names):
+            if f.startswith(".") or (here / f).is_symlink():
+                continue
+            name = (rel / f).as_posix()
+            if f.endswith(".seal") and f.removesuffix(".seal") in names:
+                yield name.removesuffix(".seal"), "file"
+            elif f.endswith(".json") and f"{f}.seal" not in names:
+                yield name.removesuffix(".json"), "checkpoint"
+
+
+def _copy_checked(source: Path, target: Path, entry: dict) -> int:
+    """Copy the plain file ``source`` to ``target`` and check the copy against ``entry``."""
+    if source.is_symlink() or not source.is_file():
+        raise LakeError(f"{source.name}: not a plain file")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        shutil.copyfile(source, target)
+        if file_entry(target) != {"bytes": entry["bytes"], "sha256": entry["sha256"]}:
+            raise LakeError(f"{source.name} does not match its seal")
+    except BaseException:
+        target.unlink(missing_ok=True)
+        raise
+    return int(entry["bytes"])
+
+
+def _copy_seal(source: Path, target: Path) -> int:
+    """Copy a seal or pointer as it was read (so a seal checked is the seal written)."""
+    data = source.read_bytes()
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_bytes(data)
+    return len(data)
+
+
+def _copy_unit(root: Path, name: str, dest: Path) -> int:
+    folder, target = inside(root, name), inside(dest, name)
+    files = json.loads((folder / UNIT_SEAL).read_text())["files"]
+    held = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if not p.is_dir()}
+    if held != {*files, UNIT_SEAL}:
+        raise LakeError(f"{name}: its files are not the ones its seal lists")
+    try:
+        size = sum(_copy_checked(inside(folder, f), inside(target, f), e) for f, e in files.items())
+        return size + _copy_seal(folder / UNIT_SEAL, target / UNIT_SEAL)
+    except BaseException:
+        remove_tree(target)  # no half unit: a folder without its seal would block a rewrite
+        raise
+
+
+def _copy_file_unit(root: Path, name: str, dest: Path) -> int:
+    seal = inside(root, f"{name}.seal")
+    size = _copy_checked(inside(root, name), inside(dest, name), json.loads(seal.read_text()))
+    return size + _copy_seal(seal, inside(dest, f"{name}.seal"))
+
+
+def _copy_checkpoint(root: Path, name: str, dest: Path) -> int:
+    pointer = inside(root, f"{name}.json")
+    doc = json.loads(pointer.read_text())
+    file = check_file_name(doc["file"])
+    size = _copy_checked(inside(root, file), inside(dest, file), doc)
+    return size + _copy_seal(pointer, inside(dest, f"{name}.json"))
+
+
+_COPY: dict[str, Callable[[Path, str, Path], int]] = {
+    "unit": _copy_unit,
+    "file": _copy_file_unit,
+    "checkpoint": _copy_checkpoint,
+}

@@ -84,6 +84,33 @@ class StopAfter(Reporter):
         yield _Bar()
 
 
+class TrainBar:
+    def __init__(self, reporter):
+        self.reporter = reporter
+
+    def advance(self, n=1):
+        pass
+
+    def update(self, completed):
+        r = self.reporter
+        if r.first_update is None:
+            r.first_update = completed
+        if r.at is not None and completed > r.at:
+            raise KeyboardInterrupt  # like a batch job killed mid-training
+
+
+class InterruptTraining(Reporter):
+    """A reporter whose training bar records where training started and can stop it."""
+
+    def __init__(self, at):
+        super().__init__(enabled=False)
+        self.at, self.first_update = at, None
+
+    @contextlib.contextmanager
+    def bar(self, description, total):
+        yield TrainBar(self) if description.startswith("train") else Bar()
+
+
 @pytest.fixture(scope="module")
 def s3_uri():
     """A real S3 server (moto) on loopback: (lake URI of s3://lakes/team, its filesystem)."""

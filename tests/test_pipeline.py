@@ -1,18 +1,17 @@
 """The stage cache, atomic commits and resumable training, on the tiny pipeline."""
 
-import contextlib
 import json
 import math
 import shutil
 
 import pytest
 import torch
-from conftest import StopAfter
+from conftest import InterruptTraining, StopAfter
 from gymnasium.utils.env_checker import check_env
 
 from pldmm.engine.cache import KINDS, plan
 from pldmm.engine.errors import PipelineError
-from pldmm.engine.progress import Bar, Reporter
+from pldmm.engine.progress import Reporter
 from pldmm.engine.spec import spec_from_dict
 from pldmm.lake.errors import MissingArtifactError
 from pldmm.lake.store import MANIFEST, Lake
@@ -93,33 +92,6 @@ def test_missing_upstream_is_a_clear_error(tmp_path, tiny_doc):
     assert not (tmp_path / "lake" / "models").exists()
 
 
-class _TrainBar:
-    def __init__(self, reporter):
-        self.reporter = reporter
-
-    def advance(self, n=1):
-        pass
-
-    def update(self, completed):
-        r = self.reporter
-        if r.first_update is None:
-            r.first_update = completed
-        if r.at is not None and completed > r.at:
-            raise KeyboardInterrupt  # like a batch job killed mid-training
-
-
-class _Interrupt(Reporter):
-    """A reporter whose training bar records where training started and can stop it."""
-
-    def __init__(self, at):
-        super().__init__(enabled=False)
-        self.at, self.first_update = at, None
-
-    @contextlib.contextmanager
-    def bar(self, description, total):
-        yield _TrainBar(self) if description.startswith("train") else Bar()
-
-
 def test_train_resumes_from_its_checkpoint(tiny_run, tiny_doc, tmp_path):
     lake, spec, first = tiny_run
     # an identical pipeline in a fresh lake that shares the upstream artifacts
@@ -129,7 +101,7 @@ def test_train_resumes_from_its_checkpoint(tiny_run, tiny_doc, tmp_path):
         src = lake.get(k.kind, k.key).path
         (fresh.root / k.kind).mkdir(exist_ok=True)
         shutil.copytree(src, fresh.root / k.kind / k.key)
-    interrupted = _Interrupt(at=15)  # after the checkpoint at step 10
+    interrupted = InterruptTraining(at=15)  # after the checkpoint at step 10
     ctx = make_context(fresh, spec, interrupted)
     with pytest.raises(KeyboardInterrupt):
         run_stage(ctx, "train")
@@ -137,7 +109,7 @@ def test_train_resumes_from_its_checkpoint(tiny_run, tiny_doc, tmp_path):
     assert not fresh.exists(k.kind, k.key)
     assert not any(p.name.startswith(".tmp") for p in (fresh.root / "models").iterdir())
     assert (fresh.root / "_work" / "models" / k.key / "checkpoint.json").is_file()  # lake.work
-    resumed = _Interrupt(at=None)
+    resumed = InterruptTraining(at=None)
     outcome = run_stage(make_context(fresh, spec, resumed), "train")
     assert resumed.first_update == 10 and not outcome.cached
     assert (fresh.root / "models" / k.key / MANIFEST).is_file()

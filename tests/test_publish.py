@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+import torch
+from conftest import InterruptTraining
 from typer.testing import CliRunner
 
 from pldmm.cli.app import app
@@ -18,7 +20,7 @@ from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.lake.publish import BUDGET_BYTES, PublishRule, is_published, open_published, publish
 from pldmm.lake.store import MANIFEST, Lake, not_published
-from pldmm.stages import make_context
+from pldmm.stages import make_context, run_stage
 
 runner = CliRunner()
 REPO = Path(__file__).resolve().parent.parent
@@ -138,9 +140,7 @@ def test_every_artifact_records_its_provenance(tiny_run):
         assert a.manifest["timing"]["seconds"] >= 0
 
 
-def test_the_report_on_two_lakes_counts_a_key_once_and_shows_provenance(
-    source, tmp_path, tiny_doc
-):
+def test_the_report_on_two_lakes_counts_a_key_once_and_shows_provenance(source, tmp_path, tiny_doc):
     from pldmm.engine.spec import spec_from_dict
 
     src, toml = Lake(source), str(_pipeline_file(tmp_path, tiny_doc))
@@ -231,3 +231,76 @@ def test_a_published_manifest_names_no_path_of_the_publishing_machine(source, tm
     assert got.manifest["provenance"]["command"] == "pldmm run p.toml --lake work -q"
     assert got.digest == src.get("evals", ev.key).digest
     assert str(tmp_path) not in (got.path / MANIFEST).read_text()
+
+
+@pytest.fixture
+def interrupted(tiny_run, tiny_doc, tmp_path):
+    """A training killed after its step-10 checkpoint, published with --work:
+    (pipeline file, results folder, the train key)."""
+    lake, spec, _ = tiny_run
+    first = Lake(tmp_path / "first")
+    for stage in ("behavior", "collect"):
+        k = plan(spec)[stage]
+        shutil.copytree(lake.get(k.kind, k.key).path, first.path(k.kind, k.key))
+    with pytest.raises(KeyboardInterrupt):
+        run_stage(make_context(first, spec, InterruptTraining(at=15)), "train")
+    toml, results = _pipeline_file(tmp_path, tiny_doc), tmp_path / "results"
+    res = _cli("lake", "publish", str(toml), "--lake", str(first.root), "--to", str(results),
+               "--work")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "1 unfinished stages' resumable state" in res.output
+    shutil.rmtree(first.root)  # the machine that ran it is gone
+    return toml, results, plan(spec)["train"]
+
+
+def test_an_interrupted_stage_published_with_work_resumes_on_the_next_machine(
+    interrupted, tiny_run, tmp_path
+):
+    toml, results, k = interrupted
+    lake, spec, _ = tiny_run
+    published = results / "_work" / "models" / k.key
+    assert sorted(p.suffix for p in published.iterdir()) == [".json", ".pt"]  # pointer, state
+    assert _cli("lake", "verify", "--lake", str(results)).exit_code == 0
+    res = _cli("lake", "restore", "--from", str(results), "--lake", str(tmp_path / "second"))
+    assert res.exit_code == 0, res.output
+    assert "1 unfinished stages' resumable state" in res.output
+    second = Lake(tmp_path / "second")
+    resumed = InterruptTraining(at=None)
+    run_stage(make_context(second, spec, resumed), "train")
+    assert resumed.first_update == 10  # from the published checkpoint, not from step 0
+    a = torch.load(second.get(k.kind, k.key).file("model.pt"), weights_only=True)
+    b = torch.load(lake.get(k.kind, k.key).file("model.pt"), weights_only=True)
+    for name in a:
+        torch.testing.assert_close(a[name], b[name])
+    # once the artifact is published, its published work goes
+    res = _cli("lake", "publish", str(toml), "--lake", str(second.root), "--to", str(results),
+               "--work")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert Lake(results).exists(k.kind, k.key) and not published.exists()
+
+
+def test_damaged_or_symlinked_published_work_is_not_restored(interrupted, tiny_run, tmp_path):
+    """Published work is untrusted: a checkpoint whose bytes no longer match its pointer,
+    and entries that are symlinks, are not copied; the stage starts over, nothing half-made."""
+    _, results, k = interrupted
+    _, spec, _ = tiny_run
+    published = results / "_work" / "models" / k.key
+    state = next(published.glob("*.pt"))
+    data = bytearray(state.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    state.write_bytes(bytes(data))
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "secret.json").write_text("{}")
+    (outside / "secret.json.seal").write_text(json.dumps({"bytes": 2, "sha256": "0" * 64}))
+    (published / "linked").symlink_to(outside, target_is_directory=True)
+    (published / "note.json").symlink_to(outside / "secret.json")
+    res = _cli("lake", "restore", "--from", str(results), "--lake", str(tmp_path / "second"))
+    assert res.exit_code == 0, res.output
+    assert "unfinished" not in res.output
+    second = Lake(tmp_path / "second")
+    assert not second.has_work(k.kind, k.key)
+    assert not list((second.root / "_work").rglob(".tmp-*"))
+    resumed = InterruptTraining(at=None)
+    run_stage(make_context(second, spec, resumed), "train")
+    assert resumed.first_update == 0

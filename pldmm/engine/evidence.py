@@ -5,7 +5,9 @@ take targets of three kinds: an artifact key (or a unique prefix of one), a pipe
 sweep file. A file names every stage key it plans (:func:`pldmm.engine.cache.plan`; a sweep,
 every cell's), and of those the artifacts the lake holds are taken;
 :func:`pldmm.lake.publish.closure` adds everything upstream. A stage of a file that has not run
-yet is simply not there: publishing a sweep in the middle of its run publishes what finished.
+yet is simply not there: publishing a sweep in the middle of its run publishes what finished,
+and, with ``work=True``, the resumable state (checkpoints, finished units) of its stages that
+were under way (:func:`pldmm.lake.publish.publish_work`), which ``restore`` brings back.
 """
 
 from __future__ import annotations
@@ -17,7 +19,14 @@ from pldmm.engine.errors import PipelineError
 from pldmm.engine.spec import load_spec, named_file
 from pldmm.engine.sweep import load_sweep
 from pldmm.lake.errors import MissingArtifactError
-from pldmm.lake.publish import Copied, PublishRule, publish, restore
+from pldmm.lake.publish import (
+    Copied,
+    PublishRule,
+    publish,
+    publish_work,
+    restore,
+    restore_work,
+)
 from pldmm.lake.store import Artifact, Lake
 
 
@@ -35,6 +44,23 @@ def planned_keys(path: Path) -> list[dict[str, StageKey]]:
     if is_sweep_file(path):
         return [c.keys for c in load_sweep(path).cells]
     return [plan(load_spec(path))]
+
+
+def _files(targets: list[str]) -> list[Path]:
+    """The pipeline and sweep files among ``targets`` (built-in names resolved)."""
+    return [p for t in targets if (p := named_file(t)) is not None and p.is_file()]
+
+
+def unfinished(lake: Lake, targets: list[str]) -> list[tuple[str, str]]:
+    """``(kind, key)`` of every stage that the files among ``targets`` plan and ``lake`` does
+    not hold yet (its work, if any, is what :func:`publish_targets` shares with ``work``)."""
+    return [
+        (k.kind, k.key)
+        for path in _files(targets)
+        for keys in planned_keys(path)
+        for k in keys.values()
+        if not lake.exists(k.kind, k.key)
+    ]
 
 
 def resolve(lake: Lake, targets: list[str]) -> list[Artifact]:
@@ -61,13 +87,19 @@ def resolve(lake: Lake, targets: list[str]) -> list[Artifact]:
 
 
 def publish_targets(
-    src: Lake, dst: Lake, targets: list[str], rule: PublishRule | None = None
+    src: Lake, dst: Lake, targets: list[str], rule: PublishRule | None = None, work: bool = False
 ) -> list[Copied]:
-    """Publish what ``targets`` name in ``src`` (and everything upstream) into ``dst``."""
-    return publish(src, dst, resolve(src, targets), rule)
+    """Publish what ``targets`` name in ``src`` (and everything upstream) into ``dst``; with
+    ``work``, also the resumable state of their unfinished stages (module doc)."""
+    done = publish(src, dst, resolve(src, targets), rule)
+    return done + (publish_work(src, dst, unfinished(src, targets)) if work else [])
 
 
 def restore_targets(src: Lake, dst: Lake, targets: list[str]) -> list[Copied]:
     """Restore the complete artifacts of the published ``src`` that ``targets`` name (all of
-    them when none are named) into the working lake ``dst``."""
-    return restore(src, dst, resolve(src, targets) if targets else None)
+    them when none are named) into the working lake ``dst``, and the published resumable state
+    of the unfinished stages among them."""
+    if not targets:
+        return restore(src, dst, None) + restore_work(src, dst)
+    done = restore(src, dst, resolve(src, targets))
+    return done + restore_work(src, dst, unfinished(dst, targets))
