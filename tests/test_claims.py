@@ -132,7 +132,7 @@ def test_claims_toml_expands_to_the_cells_the_protocol_lists():
         )
         found.add((setting, rest, seed))
     assert found == _protocol_cells()
-    assert len(sweep.cells) == 45
+    assert len(sweep.cells) == 48
 
 
 def _toml_value(v) -> str:
@@ -169,6 +169,9 @@ def test_the_smoke_protocol_runs_publishes_and_is_decided_from_the_published_lak
     for code in ("C1", "C2", "C3", "C4", "C5", "C7", "C8"):
         row = next(line for line in text.splitlines() if line.startswith(f"| {code} |"))
         assert re.search(r"\*\*(holds|fails|inconclusive)\*\*", row), row
+    # C6 from the offline meta-RL stages' artifacts alone: a verdict, or the floor with its why
+    row = next(line for line in text.splitlines() if line.startswith("| C6 |"))
+    assert re.search(r"\*\*(holds|fails|inconclusive|floor)\*\*", row), row
     assert "| 2 | 0, 1 |" in text  # two seeds behind the comparisons
 
 

@@ -80,12 +80,13 @@ def work_of(stage: str, spec: PipelineSpec) -> float:
         return float(spec.behavior.timesteps)
     if base == "collect":
         c = spec.collect
-        steps = (n_train * c.train_trajectories + n_test * c.test_trajectories) * (
+        steps = float(n_train * c.train_trajectories + n_test * c.test_trajectories) * (
             fam.max_episode_steps
         )
-        if c.mode == "replay":  # a policy trained per task first
-            steps += (n_train + n_test) * spec.behavior.timesteps
-        return float(steps)
+        if c.mode == "replay":  # a policy trained per task first, at the behavior stage's cost
+            ppo = (n_train + n_test) * spec.behavior.timesteps
+            steps += ppo * DEFAULT_RATES["behavior"] / DEFAULT_RATES["collect"]
+        return steps
     if base in ("train", "oracle"):
         run = spec.model_stage(stage)
         width = getattr(run.model, "decoder_width", 200)
@@ -97,11 +98,26 @@ def work_of(stage: str, spec: PipelineSpec) -> float:
     if stage == "ppo" and spec.ppo is not None:
         return float(n_test * spec.ppo.repeats * spec.ppo.timesteps)
     if stage == "combo" and spec.combo is not None:
-        return float(n_test * spec.combo.steps)
+        return float(n_test * spec.combo.steps) * _policy_size(spec.combo)
     if stage in OMRL_CODES and getattr(spec, stage) is not None:
         cfg = getattr(spec, stage)  # a step draws a batch from every training task
-        return float(cfg.steps * n_train * cfg.batch_size)
+        return float(cfg.steps * n_train * cfg.batch_size) * _policy_size(cfg)
     return 0.0
+
+
+# the policy networks' width² × depth at which the rates of combo, focal, macaw and merpo were
+# measured (their defaults: 256 wide, 3 layers), and the share of a step's cost at that size
+# that does not scale with it (sampling, the optimizer, Python)
+POLICY_SIZE = 256 * 256 * 3
+FIXED_SHARE = 0.07
+
+
+def _policy_size(cfg) -> float:
+    """A policy stage's cost per step relative to the default networks': a fixed share plus
+    the rest scaled by width² × depth. The share is fitted between two measurements on
+    Point-Robot (docs/claims-protocol.md, C6): at 64 × 2 FOCAL ran 14× and COMBO 7× faster
+    per step than at 256 × 3; this predicts 9×. The defaults give 1 (their rates unchanged)."""
+    return FIXED_SHARE + (1 - FIXED_SHARE) * cfg.hidden * cfg.hidden * cfg.layers / POLICY_SIZE
 
 
 def evaluate_parts(spec: PipelineSpec) -> dict[str, float]:

@@ -182,23 +182,37 @@ def _std(xs: list[float]) -> float:
     return math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1))
 
 
+def _curve(row: dict) -> list[tuple[float, float]]:
+    """A results row's learning curve as (step, return) points: PPO's and COMBO's
+    ``learning_curve`` rows, or the offline meta-RL baselines' ``curve`` of [step, mean, std]."""
+    if isinstance(row.get("curve"), list):
+        raw = [(c[0], c[1]) for c in row["curve"] if isinstance(c, list) and len(c) >= 2]
+    else:
+        curve = [c for c in row.get("learning_curve") or [] if isinstance(c, dict)]
+        raw = [
+            (c.get("gradient_steps", c.get("timesteps")), c.get("return", c.get("return_mean")))
+            for c in curve
+        ]
+    return [(x, y) for x, y in raw if rp._finite(x) and rp._finite(y)]
+
+
 def learning_curves(found: list[rp.Run], folder: Path) -> list[Figure]:
-    """Figs. 3-4: the policies' return in the true test env against gradient steps (PPO and
-    COMBO), one line per test task."""
+    """Figs. 3-4: the policies' return in the true test env against gradient steps (PPO,
+    COMBO, FOCAL, MACAW, MerPO), one line per test task."""
     plt = _plt()
     figures = []
     for run in found:
         for stage, art in sorted(run.policies.items()):
-            results = rp._json(art, "results.json") or []
+            doc = rp._json(art, "results.json") or []
+            results = (doc.get("results") or []) if isinstance(doc, dict) else doc  # omrl: wrapped
             fig, ax = plt.subplots(figsize=FIG_SIZE)
             drawn = 0
-            for r in results:
-                curve = [c for c in r.get("learning_curve") or [] if isinstance(c, dict)]
-                xs = [c.get("gradient_steps", c.get("timesteps")) for c in curve]
-                ys = [c.get("return", c.get("return_mean")) for c in curve]
-                pts = [(x, y) for x, y in zip(xs, ys) if rp._finite(x) and rp._finite(y)]
-                if pts:
-                    ax.plot(*zip(*pts), marker=".", label=f"{r['task_id']} ({r['params']})")
+            for r in results if isinstance(results, list) else []:
+                if not isinstance(r, dict):
+                    continue
+                if pts := _curve(r):
+                    label = f"{r.get('task_id', '?')} ({r.get('params', '')})"
+                    ax.plot(*zip(*pts), marker=".", label=label)
                     drawn += 1
             if not drawn:
                 _plt().close(fig)
