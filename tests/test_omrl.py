@@ -2,8 +2,10 @@
 reward -(s' - g)^2 with the goal g = -1 in one task and +1 in the other (reward-varying, as
 Point-Robot)."""
 
+import json
 import math
 
+import pytest
 import torch
 
 from pldmm_offline.offpolicy import Batch
@@ -154,15 +156,23 @@ def test_merpo_beats_a_task_blind_merpo_on_the_two_tasks():
     assert score(merpo) > score(blind) + 2.0, (score(merpo), score(blind))
 
 
-def test_a_killed_meta_training_resumes_from_its_last_curve_point(tmp_path):
+@pytest.mark.parametrize(
+    "eval_every,between", [(2, False), (4, True)], ids=["at-a-curve-point", "between-points"]
+)
+def test_a_killed_meta_training_resumes_from_its_last_checkpoint(
+    tmp_path, monkeypatch, eval_every, between
+):
     """FOCAL, MACAW and MerPO on pipelines/omrl_quick.toml's data at budgets of seconds: a run
-    killed after the curve point at step 2 resumes there and commits what the uninterrupted
-    run commits, byte for byte."""
+    killed at step 3 resumes from its checkpoint at step 2 and commits what the uninterrupted
+    run commits, byte for byte. The checkpoint is the curve point at step 2, or, with no point
+    there, the one the stage takes between points (every OMRL_CHECKPOINT_S; here every step)."""
+    import pldmm.stages.policies as policies
+
+    if between:
+        monkeypatch.setattr(policies, "OMRL_CHECKPOINT_S", 0.0)
     import contextlib
     import shutil
     from pathlib import Path
-
-    import pytest
 
     from pldmm.engine.cache import plan
     from pldmm.engine.progress import Bar, Reporter
@@ -178,7 +188,7 @@ def test_a_killed_meta_training_resumes_from_its_last_curve_point(tmp_path):
         "test = [{goal_x = 0.0, goal_y = 0.8}]\n"
     )
     cut = ["behavior.timesteps=256", "collect.train_trajectories=2", "collect.test_trajectories=2"]
-    budget = ("steps=4", "eval_every=2")
+    budget = ("steps=4", f"eval_every={eval_every}")
     cut += [f"{code}.{k}" for code in ("focal", "macaw", "merpo") for k in budget]
     cut += ["focal.encoder_steps=2", "merpo.model_steps=2", "merpo.bc_steps=2"]
     cut += ["merpo.adapt_steps=2", "merpo.rollout_batch=8", "merpo.rollout_every=1"]
@@ -217,3 +227,7 @@ def test_a_killed_meta_training_resumes_from_its_last_curve_point(tmp_path):
         done, again = whole.get(k.kind, k.key), fresh.get(k.kind, k.key)
         for name in ("results.json", f"{code}.pt"):
             assert again.file(name).read_bytes() == done.file(name).read_bytes(), (code, name)
+        steps = [
+            p[0] for p in json.loads(done.file("results.json").read_text())["results"][0]["curve"]
+        ]
+        assert steps == ([0, 4] if between else [0, 2, 4])

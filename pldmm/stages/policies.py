@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import time
 from collections.abc import Callable
 from typing import Any, cast
 
@@ -238,9 +239,7 @@ def stage_combo(ctx: StageContext, w: ArtifactWriter) -> None:
     # the floor of C6's gate: doing nothing, on the same episodes
     floor = returns_together(ctx, runs, lambda owner: zero_action(space.low, space.high))
     results = []
-    for task, combo, curve, returns, still in zip(
-        tasks, combos, curves, final, floor, strict=True
-    ):
+    for task, combo, curve, returns, still in zip(tasks, combos, curves, final, floor, strict=True):
         per_repeat = returns.reshape(ev.mpc_repeats, episodes)
         results.append(
             {
@@ -272,6 +271,13 @@ def _unit_batch(data: Transitions, low: torch.Tensor, high: torch.Tensor) -> Com
     b = _real_batch(None, None, data, False, low.device)  # type: ignore[arg-type]
     unit = (2 * (b.action - low) / (high - low) - 1).clamp(-1, 1)
     return b._replace(action=unit)
+
+
+# seconds of meta-training between checkpoints where no curve point falls (MerPO's meta steps
+# take seconds each: a run whose curve has two points would otherwise resume from step 0); a
+# checkpoint restores the run draw for draw (omrl.protocol.Resumable), so its timing is no
+# part of the key and changes no result
+OMRL_CHECKPOINT_S = 600.0
 
 
 def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
@@ -311,15 +317,23 @@ def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
             device=ctx.device,
         )
 
-    def evaluate() -> None:
-        """A curve point on every test task, then (resumable methods) the checkpoint a killed
-        run resumes from: the trainer's state and the curve so far."""
-        for i, (t, b) in enumerate(test):
-            r = returns_of(i, t["params"], method.adapt(b))
-            curves[t["task_id"]].append([method.step, float(np.mean(r)), float(np.std(r))])
+    saved_at = time.monotonic()
+
+    def checkpoint() -> None:
+        """The state a killed run resumes from (resumable methods): the trainer's and the
+        curve so far."""
+        nonlocal saved_at
         if resumable:
             state = {"method": cast(Resumable, method).training_state(), "curves": curves}
             work.save_checkpoint("meta-training", to_cpu(state))
+        saved_at = time.monotonic()
+
+    def evaluate() -> None:
+        """A curve point on every test task, then the checkpoint."""
+        for i, (t, b) in enumerate(test):
+            r = returns_of(i, t["params"], method.adapt(b))
+            curves[t["task_id"]].append([method.step, float(np.mean(r)), float(np.std(r))])
+        checkpoint()
 
     if saved is not None:
         cast(Resumable, method).restore_training_state(saved["method"])
@@ -333,6 +347,8 @@ def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
             bar.update(method.step)
             if method.step % cfg.eval_every == 0 or method.step == cfg.steps:
                 evaluate()
+            elif resumable and time.monotonic() - saved_at >= OMRL_CHECKPOINT_S:
+                checkpoint()  # between curve points too: a long meta-training loses little
     torch.save(to_cpu(method.state_dict()), w.file(f"{code}.pt"))
     results = []
     for i, (t, b) in enumerate(test):
