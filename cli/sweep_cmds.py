@@ -74,12 +74,22 @@ def _plan_doc(sweep: Sweep, lake) -> dict:
             stages[stage] = entry
         cells.append({"cell": cell.name, "values": cell.values, "stages": stages})
     n_cached = sum(s == "cached" for s in state.status.values())
+    spent, timed, resumed = rates.spent
     return {
         "sweep": sweep.name,
         "cells": cells,
         "units": {"total": len(units), "cached": n_cached, "missing": len(units) - n_cached},
         "estimated_cpu_seconds": round(missing_seconds, 1),
+        # what the cached units' manifests say they took (a resumed unit: after its resume)
+        "spent_cpu_seconds": round(spent, 1),
+        "spent_units": {"timed": timed, "resumed": resumed},
     }
+
+
+def _spent_line(doc: dict) -> str:
+    timed, resumed = doc["spent_units"]["timed"], doc["spent_units"]["resumed"]
+    line = f"spent so far: {_hms(doc['spent_cpu_seconds'])} of CPU time over {timed} timed units"
+    return line + (f" ({resumed} resumed: only their time after the resume)" if resumed else "")
 
 
 @sweep_app.command("plan")
@@ -119,6 +129,7 @@ def plan_cmd(
         f"{u['total']} units: {u['cached']} cached, {u['missing']} missing; "
         f"estimated {_hms(doc['estimated_cpu_seconds'])} of CPU time left"
     )
+    out.print(_spent_line(doc))
 
 
 def _print_by_method(doc: dict, as_json: bool) -> None:
@@ -135,7 +146,11 @@ def _print_by_method(doc: dict, as_json: bool) -> None:
         for g in groups
     ]
     if as_json:
-        print_json({"sweep": doc["sweep"], "groups": rows, "gpu_hours": "not measured"})
+        print_json({
+            "sweep": doc["sweep"], "groups": rows, "gpu_hours": "not measured",
+            "spent_cpu_hours": round(doc["spent_cpu_seconds"] / 3600, 2),
+            "spent_units": doc["spent_units"],
+        })  # fmt: skip
         return
     methods = sorted({m for r in rows for m in r["cpu_hours"]})
     table = Table(title=f"sweep {doc['sweep']}: estimated CPU hours per method")
@@ -145,6 +160,7 @@ def _print_by_method(doc: dict, as_json: bool) -> None:
         cells = [f"{r['cpu_hours'].get(m, 0.0):.1f}" for m in methods]
         table.add_row(r["group"], *cells, f"{r['total_cpu_hours']:.1f}")
     out.print(table)
+    out.print(_spent_line(doc))
 
 
 def _hms(seconds: float) -> str:

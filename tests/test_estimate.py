@@ -55,3 +55,42 @@ def test_plan_by_method_sums_the_seeds_of_each_group_once_per_unit(tmp_path, tin
     assert cell["parts"]["mpc"] == k * cell["parts"]["mpc:oracle"]
     assert doc["gpu_hours"] == "not measured"
     assert DEFAULT_RATES["evaluate"] > 0
+
+
+def test_plan_reports_what_the_cached_units_took(tmp_path, tiny_doc):
+    """`sweep plan` adds up the CPU seconds the committed units' manifests record."""
+    path = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0]\n")
+    lake = ["--lake", str(tmp_path / "l")]
+    res = runner.invoke(app, ["sweep", "run", str(path), *lake, "-q"])
+    assert res.exit_code == 0, res.output
+    plan = json.loads(runner.invoke(app, ["sweep", "plan", str(path), *lake, "--json"]).stdout)
+    manifests = list((tmp_path / "l").glob("*/*/_manifest.json"))
+    timings = [json.loads(m.read_text())["timing"] for m in manifests]
+    assert plan["units"]["missing"] == 0 and plan["estimated_cpu_seconds"] == 0
+    assert plan["spent_units"] == {"timed": len(manifests), "resumed": 0}
+    recorded = sum(t.get("cpu_seconds") or t["seconds"] for t in timings)
+    assert plan["spent_cpu_seconds"] == pytest.approx(recorded, abs=0.051)  # rounded to 0.1 s
+    doc = json.loads(
+        runner.invoke(app, ["sweep", "plan", str(path), *lake, "--by-method", "--json"]).stdout
+    )
+    assert doc["spent_cpu_hours"] == round(plan["spent_cpu_seconds"] / 3600, 2)
+    text = runner.invoke(app, ["sweep", "plan", str(path), *lake]).output
+    assert f"over {len(manifests)} timed units" in text
+
+
+def test_policy_stages_are_sized_by_their_networks_and_replay_data_by_its_training(tiny_doc):
+    from pldmm.engine.estimate import FIXED_SHARE
+
+    doc = {**tiny_doc, "pipeline": {**tiny_doc["pipeline"], "family": "point_robot"}}
+    doc["evaluate"] = {"prediction_repeats": 1, "mpc_episodes": 0}
+    doc["combo"] = {"steps": 10}
+    default = work_of("combo", spec_from_dict(doc))
+    assert default == 20 * 10  # test tasks x steps at the default networks: the rate's unit
+    doc["combo"] = {"steps": 10, "hidden": 64, "layers": 2}
+    small = work_of("combo", spec_from_dict(doc))
+    assert small == pytest.approx(default * (FIXED_SHARE + (1 - FIXED_SHARE) / 24))
+    doc["collect"] = {**doc["collect"], "mode": "replay"}
+    replay, mixed = spec_from_dict(doc), spec_from_dict({**doc, "collect": tiny_doc["collect"]})
+    ppo_steps = 40 * replay.behavior.timesteps  # a policy trained on each of the 40 tasks
+    extra = work_of("collect", replay) - work_of("collect", mixed)
+    assert extra * DEFAULT_RATES["collect"] == pytest.approx(ppo_steps * DEFAULT_RATES["behavior"])

@@ -17,6 +17,7 @@ which it used.
 
 from __future__ import annotations
 
+import math
 import statistics
 from dataclasses import dataclass
 
@@ -222,27 +223,35 @@ class Estimate:
 class RateBook:
     """Seconds per unit of work, learned from the timings in a lake's manifests."""
 
-    def __init__(self, samples: list[tuple[str, str, float]]) -> None:
+    def __init__(
+        self, samples: list[tuple[str, str, float]], spent: tuple[float, int, int] = (0.0, 0, 0)
+    ) -> None:
         # (stage, family, seconds per work)
         self.samples = samples
+        # what the committed units took: (CPU seconds, units timed, of them resumed ones, whose
+        # time is only the part after their resume)
+        self.spent = spent
 
     @classmethod
     def from_lake(cls, lake, units: dict[str, tuple[str, str, PipelineSpec]]) -> RateBook:
         """Rates from the committed artifacts of ``units`` (key -> (stage, kind, spec)) that
         carry a timing (artifacts of other pipelines have no spec to size their work by)."""
-        samples = []
+        samples, spent, timed, resumed = [], 0.0, 0, 0
         for key, (stage, kind, spec) in units.items():
             if not lake.exists(kind, key):
                 continue
             timing = lake.get(kind, key).manifest.get("timing") or {}
-            if timing.get("partial"):  # resumed, or fed by shelved units: not the whole work
-                continue
             # CPU seconds where the manifest has them (a loaded machine stretches wall time)
             seconds = timing.get("cpu_seconds") or timing.get("seconds")
+            if isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0:
+                spent, timed = spent + float(seconds), timed + 1
+                resumed += bool(timing.get("partial"))
+            if timing.get("partial"):  # resumed, or fed by shelved units: not the whole work
+                continue
             work = work_of(stage, spec)
             if seconds and work > 0:
                 samples.append((_base(stage), spec.family, float(seconds) / work))
-        return cls(samples)
+        return cls(samples, (spent, timed, resumed))
 
     def rate(self, stage: str, family: str) -> tuple[float, str]:
         stage = _base(stage)
