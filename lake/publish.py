@@ -6,12 +6,15 @@ upstream reference and ``pldmm lake verify`` mean what they mean in the lake the
 It differs in two ways:
 
 * **Bulky payloads are left out by a declared rule** (:class:`PublishRule`): a file is kept
-  when it is one that the report or ``pldmm metrics`` read (:data:`ALWAYS`: JSON documents,
-  the per-step error arrays ``errors/*.npz``, the latents ``latents.pt``), or when it is at
-  most ``max_file_bytes`` (2 MiB by default: small models and small datasets stay, so that a
-  later stage on another machine can reuse them). Every other file is listed in the manifest's
-  ``published.left_out``; its entry in ``files`` keeps its size and sha256, so the manifest's
-  digest is the source's. ``verify`` reports such files as *not published*, never as corrupt.
+  when the report reads it (:data:`ALWAYS`: JSON documents, the latents ``latents.pt``), or
+  when it is at most ``max_file_bytes`` (2 MiB by default: small models, small datasets and
+  CartPole's per-step error arrays stay, so that a later stage on another machine can reuse
+  them). Every other file is listed in the manifest's ``published.left_out``; its entry in
+  ``files`` keeps its size and sha256, so the manifest's digest is the source's. ``verify``
+  reports such files as *not published*, never as corrupt. What the report needs of a file
+  left out goes into the published note instead, derived by the caller (``derive``: the
+  evaluate artifacts' §5.3 readings, computed from the per-step errors that HalfCheetah's
+  1000-step episodes make ~13 MB per task and model).
 * **No path of the publishing machine goes in**: an absolute path in a manifest's
   ``provenance.command`` (the lake, a pipeline file) is written relative to the folder that
   holds the published lake, the repository (:func:`portable_command`). Provenance is not part
@@ -39,7 +42,7 @@ import os
 import shlex
 import shutil
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,7 +62,7 @@ from .store import KINDS, MANIFEST, MARKER, SCHEMA_VERSION, Artifact, Lake
 from .store import not_published as left_out
 from .work import WorkArea
 
-ALWAYS = ("*.json", "errors/*.npz", "latents.pt")  # what the report and `metrics` read
+ALWAYS = ("*.json", "latents.pt")  # what the report reads (errors/*.npz: see PublishRule)
 MAX_FILE_BYTES = 2 * 1024 * 1024
 BUDGET_BYTES = 100 * 1024 * 1024  # the whole of results/ (tests/test_publish.py enforces it)
 
@@ -168,10 +171,18 @@ def _portable(manifest: dict, base: Path) -> dict:
     return manifest
 
 
-def _copy(src: Artifact, dst: Lake, keep, note: dict | None, whole: bool = False) -> Copied:
+def _copy(
+    src: Artifact,
+    dst: Lake,
+    keep,
+    note: dict | None,
+    whole: bool = False,
+    derive: Callable[[Artifact], dict] | None = None,
+) -> Copied:
     """Copy ``src`` into ``dst`` under its own kind and key: the files ``keep`` accepts, each
     re-hashed against the manifest while copied, then the manifest, then one rename (the
-    commit protocol of :class:`~pldmm.lake.store.Lake`)."""
+    commit protocol of :class:`~pldmm.lake.store.Lake`). ``derive(src)`` adds its fields to
+    the published note (only for an artifact that is copied)."""
     final = dst.path(src.kind, src.key)
     with dst.lease(src.kind, src.key):
         if dst.exists(src.kind, src.key):
@@ -203,6 +214,7 @@ def _copy(src: Artifact, dst: Lake, keep, note: dict | None, whole: bool = False
             manifest = dict(src.manifest)
             if note is not None:  # into a published lake: no path of this machine
                 manifest = _portable(manifest, dst.root.parent)
+                note = {**note, **(derive(src) if derive is not None else {})}
             manifest.pop("published", None)
             if out:
                 manifest["published"] = {"left_out": out, **(note or {})}
@@ -218,11 +230,16 @@ def _copy(src: Artifact, dst: Lake, keep, note: dict | None, whole: bool = False
 
 
 def publish(
-    src: Lake, dst: Lake, artifacts: Iterable[Artifact], rule: PublishRule | None = None
+    src: Lake,
+    dst: Lake,
+    artifacts: Iterable[Artifact],
+    rule: PublishRule | None = None,
+    derive: Callable[[Artifact], dict] | None = None,
 ) -> list[Copied]:
     """Copy ``artifacts`` and everything upstream of them from ``src`` into the published
     lake ``dst`` (:func:`open_published`) under ``rule``; each source artifact is read with
-    :meth:`Lake.get` (its files checked first)."""
+    :meth:`Lake.get` (its files checked first). ``derive(artifact)`` gives fields for the
+    published note of each artifact copied (what a reader needs of the files left out)."""
     if not is_published(dst):
         raise LakeError(f"{dst.root} is not a published lake (open it with open_published)")
     rule = rule or PublishRule()
@@ -231,7 +248,7 @@ def publish(
         "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     found = closure(src, [src.get(a.kind, a.key) for a in artifacts])
-    return [_copy(a, dst, rule.keeps, note) for a in found]
+    return [_copy(a, dst, rule.keeps, note, derive=derive) for a in found]
 
 
 def restore(src: Lake, dst: Lake, artifacts: Iterable[Artifact] | None = None) -> list[Copied]:

@@ -304,3 +304,27 @@ def test_damaged_or_symlinked_published_work_is_not_restored(interrupted, tiny_r
     resumed = InterruptTraining(at=None)
     run_stage(make_context(second, spec, resumed), "train")
     assert resumed.first_update == 0
+
+
+def test_error_files_left_out_are_read_from_the_readings_in_the_published_note(source, tmp_path):
+    """Per-step error files over the size rule (HalfCheetah's are ~13 MB a task and model)
+    stay out of a published lake; the report and `pldmm metrics` read the §5.3 readings that
+    publishing derived into the note, the same as from the files. The note is untrusted: a
+    malformed one is refused in one line."""
+    from pldmm.engine.evidence import publish_targets
+    from pldmm.report.metrics import artifact_readings
+
+    src, dst = Lake(source), open_published(tmp_path / "results")
+    ev = src.list("evals")[0]
+    publish_targets(src, dst, [ev.key], PublishRule(max_file_bytes=0))
+    got = dst.get("evals", ev.key)
+    left = [n for n in not_published(got.manifest) if n.startswith("errors/")]
+    assert left and all(not (got.path / n).exists() for n in left)
+    assert artifact_readings(got) == artifact_readings(src.get("evals", ev.key))
+    res = _cli("metrics", ev.key, "--lake", str(dst.root), "--json")
+    assert res.exit_code == 0, res.output
+    manifest = json.loads((got.path / MANIFEST).read_text())
+    manifest["published"]["readings"][left[0]]["readings"] = {"mean": "x"}
+    (got.path / MANIFEST).write_text(json.dumps(manifest))
+    res = _cli("metrics", ev.key, "--lake", str(dst.root))
+    assert res.exit_code == 2 and "readings are not in the published note" in res.output

@@ -8,6 +8,9 @@ every cell's), and of those the artifacts the lake holds are taken;
 yet is simply not there: publishing a sweep in the middle of its run publishes what finished,
 and, with ``work=True``, the resumable state (checkpoints, finished units) of its stages that
 were under way (:func:`pldmm.lake.publish.publish_work`), which ``restore`` brings back.
+Each evaluate artifact's published note carries its §5.3 readings
+(:func:`pldmm.report.metrics.readings_note`), so the report reads it whole even where the size
+rule left its per-step error files out.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from pldmm.lake.publish import (
     restore_work,
 )
 from pldmm.lake.store import Artifact, Lake
+from pldmm.report.metrics import readings_note
 
 
 def is_sweep_file(path: Path) -> bool:
@@ -91,7 +95,7 @@ def publish_targets(
 ) -> list[Copied]:
     """Publish what ``targets`` name in ``src`` (and everything upstream) into ``dst``; with
     ``work``, also the resumable state of their unfinished stages (module doc)."""
-    done = publish(src, dst, resolve(src, targets), rule)
+    done = publish(src, dst, resolve(src, targets), rule, derive=readings_note)
     return done + (publish_work(src, dst, unfinished(src, targets)) if work else [])
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from pldmm.engine.errors import PipelineError
 from pldmm.lake.errors import LakeError
-from pldmm.lake.store import Artifact, Lake
+from pldmm.lake.store import Artifact, Lake, not_published
 from pldmm.lake.union import LakeSet
 from pldmm_offline import paper
 from pldmm_offline.metrics import READINGS
@@ -43,7 +43,10 @@ def setting_of(lake: Lake | LakeSet, art: Artifact) -> tuple[str, str | None]:
 
 
 def artifact_readings(art: Artifact) -> list[dict]:
-    """Every reading of every stored error file: one entry per (task, model, actions)."""
+    """Every reading of every stored error file: one entry per (task, model, actions). A file
+    that a published lake left out (too large to publish: HalfCheetah's) is read from the
+    readings its publisher derived into the manifest's published note (:func:`readings_note`),
+    checked as untrusted input."""
     if art.kind != "evals" or "results.json" not in art.manifest["files"]:
         raise PipelineError(f"{art.kind}/{art.key} is not an evaluate artifact")
     results = {r["task_id"]: r for r in json.loads(art.file("results.json").read_text())}
@@ -53,13 +56,20 @@ def artifact_readings(art: Artifact) -> list[dict]:
             f"evaluate artifact {art.key} stores no per-step errors (made before evaluate "
             "version 3): rerun `pldmm evaluate`"
         )
+    absent = set(not_published(art.manifest))
+    noted = _noted_readings(art) if absent & set(names) else {}
     out = []
     for name in names:
         task_id, model, actions = Path(name).stem.rsplit("-", 2)
-        with np.load(art.file(name)) as z:
-            sq, lengths, std = z["squared"], z["lengths"], z["obs_std"]
-            readings = {n: r.summary(sq, lengths, std).to_dict() for n, r in READINGS.items()}
-            episodes = int(len(lengths))
+        if name in absent:
+            if name not in noted:
+                raise PipelineError(
+                    f"evals/{art.key}: {name} was left out when it was published, and its "
+                    "readings are not in the published note"
+                )
+            readings, episodes = noted[name]
+        else:
+            readings, episodes = _file_readings(art.file(name))
         row = results.get(task_id, {})
         out.append(
             {
@@ -71,6 +81,49 @@ def artifact_readings(art: Artifact) -> list[dict]:
                 "readings": readings,
             }
         )
+    return out
+
+
+def _file_readings(path: Path) -> tuple[dict[str, dict], int]:
+    with np.load(path) as z:
+        sq, lengths, std = z["squared"], z["lengths"], z["obs_std"]
+        readings = {n: r.summary(sq, lengths, std).to_dict() for n, r in READINGS.items()}
+        return readings, int(len(lengths))
+
+
+def readings_note(art: Artifact) -> dict:
+    """What a published copy of the evaluate artifact ``art`` carries in its note so that the
+    report and ``pldmm metrics`` need none of its error files: every reading of each
+    (``{"readings": {file name: {"episodes": n, "readings": {reading: summary}}}}``); empty
+    for other artifacts."""
+    if art.kind != "evals":
+        return {}
+    names = sorted(n for n in art.manifest.get("files", {}) if n.startswith("errors/"))
+    out = {}
+    for name in names:
+        readings, episodes = _file_readings(art.file(name))
+        out[name] = {"episodes": episodes, "readings": readings}
+    return {"readings": out} if out else {}
+
+
+def _noted_readings(art: Artifact) -> dict[str, tuple[dict[str, dict], int]]:
+    """The published note's readings (:func:`readings_note`) that are well formed: every
+    reading's summary with a number or None as mean and std, a count of episodes."""
+    note = art.manifest.get("published")
+    doc = note.get("readings") if isinstance(note, dict) else None
+    out: dict[str, tuple[dict[str, dict], int]] = {}
+    for name, entry in (doc or {}).items() if isinstance(doc, dict) else []:
+        if not isinstance(entry, dict) or not isinstance(entry.get("readings"), dict):
+            continue
+        readings, episodes = entry["readings"], entry.get("episodes")
+        if set(readings) != set(READINGS) or not isinstance(episodes, int) or episodes < 0:
+            continue
+        if all(
+            isinstance(r, dict)
+            and all(k in r and isinstance(r[k], (int, float, type(None))) for k in ("mean", "std"))
+            for r in readings.values()
+        ):
+            out[name] = ({n: dict(r) for n, r in readings.items()}, episodes)
     return out
 
 
