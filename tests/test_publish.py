@@ -328,3 +328,23 @@ def test_error_files_left_out_are_read_from_the_readings_in_the_published_note(s
     (got.path / MANIFEST).write_text(json.dumps(manifest))
     res = _cli("metrics", ev.key, "--lake", str(dst.root))
     assert res.exit_code == 2 and "readings are not in the published note" in res.output
+
+
+def test_git_keeps_the_published_work_of_results():
+    """What `lake publish --work` writes under results/_work is committed with results/ (the
+    next machine restores it from the clone); its temporary entries are not."""
+    import subprocess
+
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+
+    def ignored(path: str) -> bool:
+        res = subprocess.run(["git", "-C", str(REPO), "check-ignore", "-q", path], check=False)
+        return res.returncode == 0
+
+    key = "ab" * 12
+    assert not ignored(f"results/_work/models/{key}/checkpoint.json")
+    assert not ignored(f"results/_work/models/{key}/checkpoint.0123456789ab.pt")
+    assert not ignored(f"results/evals/{key}/_manifest.json")
+    assert ignored(f"results/_work/models/{key}/.tmp-x-1-abc")
+    assert ignored(f"results/_work/models/.tmp-{key}-1-abc/checkpoint.json")
