@@ -77,6 +77,14 @@ def lake_publish(
             "(a run under way), so that the next machine resumes them after restore.",
         ),
     ] = False,
+    lean: Annotated[
+        bool,
+        typer.Option(
+            "--lean",
+            help="Leave out the weights and transitions of the files' models, policies and "
+            "datasets that every stage reading them has read (the report needs none of them).",
+        ),
+    ] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Copy what TARGETS name, and everything upstream, into the published lake --to: every
@@ -88,7 +96,7 @@ def lake_publish(
     src = open_lake(lake, create=False)
     dst = open_published(to)
     rule = PublishRule(max_file_bytes=int(max_file_mb * 1024 * 1024))
-    done = publish_targets(src, dst, list(targets or []), rule, work)
+    done = publish_targets(src, dst, list(targets or []), rule, work, lean)
     size = folder_bytes(dst.root)
     _report(done, as_json, {"published_bytes": size, "budget_bytes": BUDGET_BYTES})
     if size > BUDGET_BYTES:

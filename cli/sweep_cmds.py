@@ -14,6 +14,8 @@ from pldmm.engine.estimate import RateBook, cost_by_method, evaluate_parts
 from pldmm.engine.executors import make_executor
 from pldmm.engine.progress import Reporter
 from pldmm.engine.sweep import (
+    FINISHED,
+    NOT_NEEDED,
     Sweep,
     SweepState,
     Unit,
@@ -63,7 +65,9 @@ def _plan_doc(sweep: Sweep, lake) -> dict:
         for stage, k in cell.keys.items():
             cached = state.status[k.key] == "cached"
             entry: dict = {"key": k.key, "cached": cached}
-            if not cached and not units[k.key].imported:
+            if state.status[k.key] == NOT_NEEDED:  # everything made from it is in the lake
+                entry["not_needed"] = True
+            elif not cached and not units[k.key].imported:
                 est = rates.estimate(stage, cell.spec)
                 entry |= {"estimate_s": round(est.seconds, 1), "rate_from": est.source}
                 if stage == "evaluate":  # its work by what it evaluates (cost_by_method)
@@ -74,11 +78,17 @@ def _plan_doc(sweep: Sweep, lake) -> dict:
             stages[stage] = entry
         cells.append({"cell": cell.name, "values": cell.values, "stages": stages})
     n_cached = sum(s == "cached" for s in state.status.values())
+    n_skip = sum(s == NOT_NEEDED for s in state.status.values())
     spent, timed, resumed = rates.spent
     return {
         "sweep": sweep.name,
         "cells": cells,
-        "units": {"total": len(units), "cached": n_cached, "missing": len(units) - n_cached},
+        "units": {
+            "total": len(units),
+            "cached": n_cached,
+            "not_needed": n_skip,
+            "missing": len(units) - n_cached - n_skip,
+        },
         "estimated_cpu_seconds": round(missing_seconds, 1),
         # what the cached units' manifests say they took (a resumed unit: after its resume)
         "spent_cpu_seconds": round(spent, 1),
@@ -120,13 +130,19 @@ def plan_cmd(
     table.add_column("missing stages")
     table.add_column("estimate", justify="right")
     for c in doc["cells"]:
-        miss = [s for s, e in c["stages"].items() if not e["cached"]]
+        miss = [s for s, e in c["stages"].items() if not e["cached"] and not e.get("not_needed")]
         secs = sum(e.get("estimate_s", 0.0) for e in c["stages"].values())
         table.add_row(c["cell"], ", ".join(miss) or "(all cached)", _hms(secs))
     out.print(table)
     u = doc["units"]
     out.print(
-        f"{u['total']} units: {u['cached']} cached, {u['missing']} missing; "
+        f"{u['total']} units: {u['cached']} cached, {u['missing']} missing"
+        + (
+            f", {u['not_needed']} not needed (what they make is in the lake)"
+            if u["not_needed"]
+            else ""
+        )
+        + "; "
         f"estimated {_hms(doc['estimated_cpu_seconds'])} of CPU time left"
     )
     out.print(_spent_line(doc))
@@ -178,7 +194,7 @@ def _state_doc(sweep: Sweep, state: SweepState, finished: bool) -> dict:
         "cells": cells,
         "units": {
             s: sum(v == s for v in state.status.values())
-            for s in ("cached", "done", "running", "failed", "blocked")
+            for s in ("cached", "done", NOT_NEEDED, "running", "failed", "blocked")
         },
     }
 
@@ -218,7 +234,7 @@ def run_cmd(
     t0 = time.monotonic()
 
     def on_event(event: str, unit: Unit, state: SweepState) -> None:
-        finished = sum(s in ("done", "cached", "failed", "blocked") for s in state.status.values())
+        finished = sum(s in (*FINISHED, "failed", "blocked") for s in state.status.values())
         cell = sweep.cells[unit.cell].name
         if event == "start":
             reporter.log(f"[{finished}/{total}] {unit.stage} started ({cell})")

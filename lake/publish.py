@@ -233,22 +233,31 @@ def publish(
     src: Lake,
     dst: Lake,
     artifacts: Iterable[Artifact],
-    rule: PublishRule | None = None,
+    rule: PublishRule | Callable[[Artifact], PublishRule] | None = None,
     derive: Callable[[Artifact], dict] | None = None,
 ) -> list[Copied]:
     """Copy ``artifacts`` and everything upstream of them from ``src`` into the published
-    lake ``dst`` (:func:`open_published`) under ``rule``; each source artifact is read with
-    :meth:`Lake.get` (its files checked first). ``derive(artifact)`` gives fields for the
-    published note of each artifact copied (what a reader needs of the files left out)."""
+    lake ``dst`` (:func:`open_published`) under ``rule`` (one for all, or one per artifact);
+    each source artifact is read with :meth:`Lake.get` (its files checked first).
+    ``derive(artifact)`` gives fields for the published note of each artifact copied (what a
+    reader needs of the files left out)."""
     if not is_published(dst):
         raise LakeError(f"{dst.root} is not a published lake (open it with open_published)")
-    rule = rule or PublishRule()
-    note = {
-        "rule": rule.to_dict(),
-        "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    }
+    if callable(rule):
+        rule_of = rule
+    else:
+        fixed = rule or PublishRule()
+
+        def rule_of(_: Artifact) -> PublishRule:
+            return fixed
+
+    at = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     found = closure(src, [src.get(a.kind, a.key) for a in artifacts])
-    return [_copy(a, dst, rule.keeps, note, derive=derive) for a in found]
+    out = []
+    for a in found:
+        r = rule_of(a)
+        out.append(_copy(a, dst, r.keeps, {"rule": r.to_dict(), "at": at}, derive=derive))
+    return out
 
 
 def restore(src: Lake, dst: Lake, artifacts: Iterable[Artifact] | None = None) -> list[Copied]:

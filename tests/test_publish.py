@@ -348,3 +348,33 @@ def test_git_keeps_the_published_work_of_results():
     assert not ignored(f"results/evals/{key}/_manifest.json")
     assert ignored(f"results/_work/models/{key}/.tmp-x-1-abc")
     assert ignored(f"results/_work/models/.tmp-{key}-1-abc/checkpoint.json")
+
+
+def test_a_lean_publish_leaves_out_what_was_read_and_the_restored_sweep_makes_nothing(
+    tmp_path, tiny_doc
+):
+    """--lean: the behavior policy, dataset and model that every stage of the sweep has read
+    go in without their payload; the report reads the published lake whole, and a new machine
+    that restores it finds the sweep finished (those units not needed, nothing remade)."""
+    from test_sweep import write_sweep
+
+    path, work = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0]\n"), tmp_path / "work"
+    assert _cli("sweep", "run", str(path), "--lake", str(work), "-q").exit_code == 0
+    results = tmp_path / "results"
+    res = _cli("lake", "publish", str(path), "--lake", str(work), "--to", str(results), "--lean")
+    assert res.exit_code == 0, res.output
+    dst = Lake(results)
+    kinds = {a.kind: a for a in dst.list()}
+    for kind in ("models", "datasets"):
+        assert not_published(kinds[kind].manifest), kind  # the weights, the transitions
+    assert not not_published(kinds["evals"].manifest) and not not_published(
+        kinds["adapted"].manifest
+    )
+    report = _cli("report", str(path), "--lake", str(results), "--out", str(tmp_path / "r"))
+    assert report.exit_code == 0, report.output
+    res = _cli("lake", "restore", "--from", str(results), "--lake", str(tmp_path / "second"))
+    assert res.exit_code == 0, res.output
+    cmd = ["sweep", "run", str(path), "--lake", str(tmp_path / "second"), "--json", "-q"]
+    doc = json.loads(_cli(*cmd).stdout)
+    assert doc["units"]["done"] == 0 and doc["units"]["not needed"] == 3  # behavior, data, model
+    assert all(c["state"] == "done" for c in doc["cells"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -216,7 +217,7 @@ def test_plan_and_status_before_running(tmp_path, tiny_doc):
     res = runner.invoke(app, ["sweep", "plan", str(path), "--lake", str(tmp_path / "l"), "--json"])
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
-    assert doc["units"] == {"total": 16, "cached": 0, "missing": 16}
+    assert doc["units"] == {"total": 16, "cached": 0, "not_needed": 0, "missing": 16}
     assert doc["estimated_cpu_seconds"] > 0
     assert all(e["rate_from"] == "default" for c in doc["cells"] for e in c["stages"].values())
     res = runner.invoke(
@@ -292,3 +293,33 @@ def test_workers_take_no_more_threads_than_the_driver_is_given(monkeypatch):
     assert threads_per_worker(1, cores=8) == 1
     monkeypatch.setenv("OMP_NUM_THREADS", "16")  # never more than the cores allow
     assert threads_per_worker(2, cores=8) == 4
+
+
+def test_a_unit_whose_products_are_all_in_the_lake_is_not_remade(tmp_path, tiny_doc):
+    """A lake restored from a published one may lack a model whose adapt and evaluate are
+    there (its weights left out by the size rule): the sweep counts it as not needed and
+    makes nothing; once something made from it is missing again, it is remade."""
+    path, lake_dir = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0]\n"), tmp_path / "lake"
+    cmd = ["sweep", "run", str(path), "--lake", str(lake_dir), "--json", "-q"]
+    assert runner.invoke(app, cmd).exit_code == 0
+    keys, lake = load_sweep(path).cells[0].keys, open_lake(lake_dir)
+    train = keys["train"]
+    shutil.rmtree(lake.path(train.kind, train.key))
+    plan_cmd = ["sweep", "plan", str(path), "--lake", str(lake_dir), "--json"]
+    plan = json.loads(runner.invoke(app, plan_cmd).stdout)
+    assert plan["units"]["not_needed"] == 1 and plan["units"]["missing"] == 0
+    assert plan["cells"][0]["stages"]["train"].get("not_needed") is True
+    assert plan["estimated_cpu_seconds"] == 0
+    doc = json.loads(runner.invoke(app, cmd).stdout)
+    assert doc["units"]["not needed"] == 1 and doc["units"]["done"] == 0
+    assert not lake.exists(train.kind, train.key)
+    status = runner.invoke(app, ["sweep", "status", str(path), "--lake", str(lake_dir), "--json"])
+    assert json.loads(status.stdout)["counts"]["done"] == 1
+    # without the evaluate (a product: always needed) the adapt and the model it reads are
+    # needed again, and remade as they were
+    for stage in ("adapt", "evaluate"):
+        k = keys[stage]
+        shutil.rmtree(lake.path(k.kind, k.key))
+    doc = json.loads(runner.invoke(app, cmd).stdout)
+    assert doc["units"]["done"] == 3 and doc["units"]["not needed"] == 0
+    assert all(lake.exists(k.kind, k.key) for k in keys.values())

@@ -90,12 +90,47 @@ def resolve(lake: Lake, targets: list[str]) -> list[Artifact]:
     return list(out.values())
 
 
+# what a lean publish leaves out of an artifact that every planned stage has read: all but the
+# report's files (JSON, latents), of the kinds whose payload only feeds later stages
+LEAN = PublishRule(max_file_bytes=0)
+LEAN_KINDS = ("models", "policies", "datasets")
+
+
+def consumed(lake: Lake, targets: list[str]) -> set[str]:
+    """Keys that the files among ``targets`` plan, that other planned stages read, and whose
+    every such reader ``lake`` holds: nothing left to make needs them (the sweep counts them
+    as not needed when they are missing, :func:`pldmm.engine.sweep.not_needed`)."""
+    readers: dict[str, set[str]] = {}
+    kinds: dict[str, str] = {}
+    for path in _files(targets):
+        for keys in planned_keys(path):
+            for k in keys.values():
+                kinds[k.key] = k.kind
+                for up in k.inputs.get("upstream", {}).values():
+                    readers.setdefault(up, set()).add(k.key)
+    return {key for key, below in readers.items() if all(lake.exists(kinds[r], r) for r in below)}
+
+
 def publish_targets(
-    src: Lake, dst: Lake, targets: list[str], rule: PublishRule | None = None, work: bool = False
+    src: Lake,
+    dst: Lake,
+    targets: list[str],
+    rule: PublishRule | None = None,
+    work: bool = False,
+    lean: bool = False,
 ) -> list[Copied]:
     """Publish what ``targets`` name in ``src`` (and everything upstream) into ``dst``; with
-    ``work``, also the resumable state of their unfinished stages (module doc)."""
-    done = publish(src, dst, resolve(src, targets), rule, derive=readings_note)
+    ``work``, also the resumable state of their unfinished stages; with ``lean``, a model,
+    policy or dataset that every planned stage reading it has read (:func:`consumed`) goes
+    in without its payload (:data:`LEAN`: the report reads none of it), as the size rule
+    leaves bulky files out (module doc)."""
+    base = rule or PublishRule()
+    done_with = consumed(src, targets) if lean else set()
+
+    def rule_of(a: Artifact) -> PublishRule:
+        return LEAN if a.kind in LEAN_KINDS and a.key in done_with else base
+
+    done = publish(src, dst, resolve(src, targets), rule_of, derive=readings_note)
     return done + (publish_work(src, dst, unfinished(src, targets)) if work else [])
 
 

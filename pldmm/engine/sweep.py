@@ -258,9 +258,32 @@ def units_of(sweep: Sweep) -> dict[str, Unit]:
 
 
 # ----- scheduling -------------------------------------------------------------------------
+NOT_NEEDED = "not needed"  # missing, but everything made from it is committed
+FINISHED = ("done", "cached", NOT_NEEDED)
+
+
+def not_needed(units: dict[str, Unit], have: set[str]) -> set[str]:
+    """The missing units (not in ``have``) whose every dependent unit is in ``have`` or itself
+    not needed: nothing left to make reads them. A unit nothing depends on (an evaluate, a
+    policy stage) is a product and always needed. This is what lets a lake restored from a
+    published one (:mod:`pldmm.lake.publish`, whose size rule leaves bulky models and
+    datasets out) resume a sweep without remaking what its finished cells were made from."""
+    dependents: dict[str, list[str]] = {}
+    for key, u in units.items():
+        for d in u.deps:
+            dependents.setdefault(d, []).append(key)
+    out: set[str] = set()
+    for key in reversed(list(units)):  # units_of lists upstream first: dependents decide first
+        below = dependents.get(key, [])
+        if key not in have and below and all(d in have or d in out for d in below):
+            out.add(key)
+    return out
+
+
 @dataclass
 class SweepState:
-    """Where a sweep stands: per unit ``done``/``cached``/``failed``/``blocked``/``pending``."""
+    """Where a sweep stands: per unit ``done``/``cached``/``failed``/``blocked``/``pending``,
+    or ``not needed`` (:func:`not_needed`), which counts as finished."""
 
     units: dict[str, Unit]
     status: dict[str, str] = field(default_factory=dict)
@@ -272,7 +295,7 @@ class SweepState:
         for cell in sweep.cells:
             keys = [k.key for k in cell.keys.values()]
             states = [self.status.get(k, "pending") for k in keys]
-            if all(s in ("done", "cached") for s in states):
+            if all(s in FINISHED for s in states):
                 state = "done"
             elif any(s == "failed" for s in states) or any(s == "blocked" for s in states):
                 state = "failed"
@@ -286,7 +309,7 @@ class SweepState:
                     "cell": cell.name,
                     "state": state,
                     "reason": why,
-                    "stages_done": sum(s in ("done", "cached") for s in states),
+                    "stages_done": sum(s in FINISHED for s in states),
                     "stages": len(states),
                 }
             )
@@ -318,13 +341,16 @@ def run_sweep(
     for key, u in units.items():
         if lake.exists(u.kind, key):
             state.status[key] = "cached"
-        elif u.imported:
+    for key in not_needed(units, {k for k, s in state.status.items() if s == "cached"}):
+        state.status[key] = NOT_NEEDED
+    for key, u in units.items():
+        if u.imported and key not in state.status:
             state.status[key] = "failed"
             state.reasons[key] = f"imported dataset {key} is not in the lake"
     running: dict[object, str] = {}
     attempts: dict[str, int] = {}
 
-    def ready(u: Unit) -> bool:
+    def ready(u: Unit) -> bool:  # (a unit that runs has no "not needed" upstream)
         return all(state.status.get(d) in ("done", "cached") for d in u.deps)
 
     def block_downstream() -> None:
@@ -381,10 +407,13 @@ def sweep_results(sweep: Sweep, lake) -> list[dict]:
     """Every cell's results (the evaluate artifact's rows, plus ppo/combo returns) if done."""
     from pldmm.engine.runner import collect_results
 
+    units = units_of(sweep)
+    have = {k for k, u in units.items() if lake.exists(u.kind, k)}
+    done = have | not_needed(units, have)  # what results read is a product: always in `have`
     out = []
     for cell in sweep.cells:
         keys = cell.keys
-        if all(lake.exists(k.kind, k.key) for k in keys.values()):
+        if all(k.key in done for k in keys.values()):
             out.append(
                 {
                     "cell": cell.name,
@@ -402,6 +431,8 @@ def lake_state(sweep: Sweep, lake) -> SweepState:
     state = SweepState(units)
     for key, u in units.items():
         state.status[key] = "cached" if lake.exists(u.kind, key) else "pending"
+    for key in not_needed(units, {k for k, s in state.status.items() if s == "cached"}):
+        state.status[key] = NOT_NEEDED
     return state
 
 
@@ -410,4 +441,4 @@ def stage_order(stage: str) -> int:
 
 
 def iter_missing(state: SweepState) -> Iterable[Unit]:
-    return (u for k, u in state.units.items() if state.status.get(k) not in ("done", "cached"))
+    return (u for k, u in state.units.items() if state.status.get(k) not in FINISHED)
