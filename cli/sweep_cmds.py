@@ -16,6 +16,7 @@ from pldmm.engine.progress import Reporter
 from pldmm.engine.sweep import (
     FINISHED,
     NOT_NEEDED,
+    PUBLISHED,
     Sweep,
     SweepState,
     Unit,
@@ -25,7 +26,9 @@ from pldmm.engine.sweep import (
     sweep_results,
     units_of,
 )
+from pldmm.lake.publish import is_published
 from pldmm.lake.remote import open_lake
+from pldmm.lake.store import Lake
 from pldmm_offline.device import DeviceError, runtime_device
 
 from .common import DEFAULT_LAKE, LakeOpt, QuietOpt, app, bench_app, guarded, out, print_json
@@ -40,6 +43,23 @@ SweepArg = Annotated[
     Path, typer.Argument(help="Sweep file (TOML), e.g. pipelines/sweeps/smoke.toml.")
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document.")]
+PublishedOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--published",
+        help="A published lake (e.g. results) whose artifacts count as made where nothing "
+        "left to make reads them: a machine restored from it remakes none of them.",
+    ),
+]
+
+
+def _published(path: Path | None) -> Lake | None:
+    if path is None:
+        return None
+    found = Lake(path, create=False)
+    if not is_published(found):
+        raise PipelineError(f"{str(path)!r} is not a published lake")
+    return found
 
 
 def _record_name(sweep: Sweep) -> str:
@@ -53,11 +73,11 @@ def _lake_uri(lake: str) -> str:
     return str(Path(lake.removeprefix("file://")).resolve())
 
 
-def _plan_doc(sweep: Sweep, lake) -> dict:
+def _plan_doc(sweep: Sweep, lake, published: Lake | None = None) -> dict:
     units = units_of(sweep)
     specs = {k: (u.stage, u.kind, sweep.cells[u.cell].spec) for k, u in units.items()}
     rates = RateBook.from_lake(lake, specs)
-    state = lake_state(sweep, lake)
+    state = lake_state(sweep, lake, published)
     cells, missing_seconds = [], 0.0
     counted: set[str] = set()
     for cell in sweep.cells:
@@ -67,6 +87,8 @@ def _plan_doc(sweep: Sweep, lake) -> dict:
             entry: dict = {"key": k.key, "cached": cached}
             if state.status[k.key] == NOT_NEEDED:  # everything made from it is in the lake
                 entry["not_needed"] = True
+            elif state.status[k.key] == PUBLISHED:  # held by the published lake, not re-made
+                entry["published"] = True
             elif not cached and not units[k.key].imported:
                 est = rates.estimate(stage, cell.spec)
                 entry |= {"estimate_s": round(est.seconds, 1), "rate_from": est.source}
@@ -79,6 +101,7 @@ def _plan_doc(sweep: Sweep, lake) -> dict:
         cells.append({"cell": cell.name, "values": cell.values, "stages": stages})
     n_cached = sum(s == "cached" for s in state.status.values())
     n_skip = sum(s == NOT_NEEDED for s in state.status.values())
+    n_held = sum(s == PUBLISHED for s in state.status.values())
     spent, timed, resumed = rates.spent
     return {
         "sweep": sweep.name,
@@ -87,7 +110,8 @@ def _plan_doc(sweep: Sweep, lake) -> dict:
             "total": len(units),
             "cached": n_cached,
             "not_needed": n_skip,
-            "missing": len(units) - n_cached - n_skip,
+            "published": n_held,
+            "missing": len(units) - n_cached - n_skip - n_held,
         },
         "estimated_cpu_seconds": round(missing_seconds, 1),
         # what the cached units' manifests say they took (a resumed unit: after its resume)
@@ -107,6 +131,7 @@ def _spent_line(doc: dict) -> str:
 def plan_cmd(
     sweep_file: SweepArg,
     lake: LakeOpt = DEFAULT_LAKE,
+    published: PublishedOpt = None,
     as_json: JsonOpt = False,
     by_method: Annotated[
         bool,
@@ -118,7 +143,7 @@ def plan_cmd(
 ) -> None:
     """The cells, which stages are cached or missing, and the estimated CPU time left."""
     sweep = load_sweep(sweep_file)
-    doc = _plan_doc(sweep, open_lake(lake))
+    doc = _plan_doc(sweep, open_lake(lake), _published(published))
     if by_method:
         _print_by_method(doc, as_json)
         return
@@ -130,7 +155,11 @@ def plan_cmd(
     table.add_column("missing stages")
     table.add_column("estimate", justify="right")
     for c in doc["cells"]:
-        miss = [s for s, e in c["stages"].items() if not e["cached"] and not e.get("not_needed")]
+        miss = [
+            s
+            for s, e in c["stages"].items()
+            if not (e["cached"] or e.get("not_needed") or e.get("published"))
+        ]
         secs = sum(e.get("estimate_s", 0.0) for e in c["stages"].values())
         table.add_row(c["cell"], ", ".join(miss) or "(all cached)", _hms(secs))
     out.print(table)
@@ -193,8 +222,8 @@ def _state_doc(sweep: Sweep, state: SweepState, finished: bool) -> dict:
         "finished": finished,
         "cells": cells,
         "units": {
-            s: sum(v == s for v in state.status.values())
-            for s in ("cached", "done", NOT_NEEDED, "running", "failed", "blocked")
+            s.replace(" ", "_"): sum(v == s for v in state.status.values())
+            for s in ("cached", "done", NOT_NEEDED, PUBLISHED, "running", "failed", "blocked")
         },
     }
 
@@ -204,6 +233,7 @@ def _state_doc(sweep: Sweep, state: SweepState, finished: bool) -> dict:
 def run_cmd(
     sweep_file: SweepArg,
     lake: LakeOpt = DEFAULT_LAKE,
+    published: PublishedOpt = None,
     executor: Annotated[
         str, typer.Option("--executor", help="local (worker processes) or ray (Ray tasks).")
     ] = "local",
@@ -246,7 +276,7 @@ def run_cmd(
         the_lake.write_record(record, _state_doc(sweep, state, finished=False))
 
     try:
-        state = run_sweep(sweep, the_lake, uri, ex, on_event)
+        state = run_sweep(sweep, the_lake, uri, ex, on_event, _published(published))
     finally:
         ex.close()
     doc = _state_doc(sweep, state, finished=True)
@@ -282,13 +312,16 @@ def _print_cells(cells: list[dict]) -> None:
 @sweep_app.command("status")
 @guarded
 def status_cmd(
-    sweep_file: SweepArg, lake: LakeOpt = DEFAULT_LAKE, as_json: JsonOpt = False
+    sweep_file: SweepArg,
+    lake: LakeOpt = DEFAULT_LAKE,
+    published: PublishedOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Cells done / running / failed / pending: the lake's artifacts, and the last driver's
     record for what is running and why a cell failed."""
     sweep = load_sweep(sweep_file)
     the_lake = open_lake(lake)
-    state = lake_state(sweep, the_lake)
+    state = lake_state(sweep, the_lake, _published(published))
     last = the_lake.read_record(_record_name(sweep)) or {}
     recorded = {c["cell"]: c for c in last.get("cells", []) if isinstance(c, dict)}
     cells = state.cell_status(sweep)

@@ -60,7 +60,7 @@ from .errors import LakeError, MissingArtifactError
 from .names import KEY, inside
 from .store import KINDS, MANIFEST, MARKER, SCHEMA_VERSION, Artifact, Lake
 from .store import not_published as left_out
-from .work import WorkArea
+from .work import copy_complete, holds_work
 
 ALWAYS = ("*.json", "latents.pt")  # what the report reads (errors/*.npz: see PublishRule)
 MAX_FILE_BYTES = 2 * 1024 * 1024
@@ -280,20 +280,34 @@ def restore(src: Lake, dst: Lake, artifacts: Iterable[Artifact] | None = None) -
     return out
 
 
-def _put_work(src: Path, dst: Lake, kind: str, key: str, replace: bool) -> int:
+def _work_folder(lake: Lake, kind: str) -> Path:
+    """``lake``'s ``_work/<kind>`` folder, refused if it or ``_work`` is a symlink (a published
+    lake comes from a clone: what it links to is not the lake's)."""
+    for folder in (lake.root / "_work", lake.root / "_work" / kind):
+        if folder.is_symlink():
+            raise LakeError(f"{folder} is a symlink; a lake's work folders are plain folders")
+    return lake.root / "_work" / kind
+
+
+def _put_work(src: Path, dst: Lake, kind: str, key: str, replace: bool, wanted=lambda: True) -> int:
     """Copy the complete entries of the work folder ``src`` into ``dst``'s ``_work/kind/key``
     through a temporary folder and one rename (the previous state, if ``replace``, goes to the
-    trash first); 0 when nothing complete was there (and nothing is written)."""
-    folder = dst.root / "_work" / kind
+    trash first); 0 when nothing complete was there, or ``wanted()`` says no after the copy
+    (and nothing is written). A key folder holding nothing counts as absent."""
+    folder = _work_folder(dst, kind)
     folder.mkdir(parents=True, exist_ok=True)
     final, tmp = folder / key, folder / unique_name(TMP, key)
     tmp.mkdir()
     try:
-        size = WorkArea(src).copy_complete(tmp)
-        if size == 0:
+        size = copy_complete(src, tmp)
+        if size == 0 or not wanted():
             remove_tree(tmp)
             return 0
         fsync_tree(tmp)
+        if final.is_symlink():  # not a key's folder: never followed
+            final.unlink()
+        elif final.exists() and not holds_work(final):  # an empty one holds nothing to keep
+            remove_tree(final)
         if final.exists():
             if not replace:
                 remove_tree(tmp)
@@ -314,7 +328,9 @@ def _put_work(src: Path, dst: Lake, kind: str, key: str, replace: bool) -> int:
 def published_work(lake: Lake) -> list[tuple[str, str]]:
     """``(kind, key)`` of every key folder under ``lake``'s ``_work/`` (symlinks, stray
     files and other names are not keys' folders and are not listed)."""
-    out = []
+    out: list[tuple[str, str]] = []
+    if (lake.root / "_work").is_symlink():
+        return out
     for kind in KINDS:
         folder = lake.root / "_work" / kind
         if folder.is_dir() and not folder.is_symlink():
@@ -337,8 +353,15 @@ def publish_work(src: Lake, dst: Lake, refs: Iterable[tuple[str, str]]) -> list[
     for kind, key in dict.fromkeys(refs):
         if src.exists(kind, key) or dst.exists(kind, key) or not src.has_work(kind, key):
             continue
-        with dst.lease(kind, key):
-            size = _put_work(src.work_dir(kind, key), dst, kind, key, replace=True)
+        with dst.lease(kind, key):  # not src's: its writer may be running, and is only read
+            size = _put_work(
+                src.root / "_work" / kind / key,
+                dst,
+                kind,
+                key,
+                replace=True,
+                wanted=lambda k=kind, key=key: not src.exists(k, key),  # committed meanwhile
+            )
         if size:
             out.append(Copied(kind, key, "work", size))
     for kind, key in published_work(dst):
@@ -359,8 +382,8 @@ def restore_work(
     wanted = None if refs is None else set(refs)
     out = []
     for kind, key in published_work(src):
-        if wanted is not None and (kind, key) not in wanted:
-            continue
+        if (wanted is not None and (kind, key) not in wanted) or src.exists(kind, key):
+            continue  # (work of a key published since is stale)
         with dst.lease(kind, key):
             if dst.exists(kind, key) or dst.has_work(kind, key):
                 out.append(Copied(kind, key, "present", 0))

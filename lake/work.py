@@ -24,6 +24,7 @@ import shutil
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 from .durable import (
     TMP,
@@ -36,6 +37,7 @@ from .durable import (
     write_bytes,
 )
 from .errors import LakeError
+from .limits import check_count, loads_json
 from .names import check_file_name, inside
 from .tensors import load_pt, save_pt
 
@@ -149,13 +151,7 @@ class WorkArea:
 
         Publishing and restoring unfinished stages (:mod:`pldmm.lake.publish`) use it in both
         directions, so what comes from a published lake passes the same checks."""
-        size = 0
-        for rel, kind in _complete_entries(self.path):
-            try:
-                size += _COPY[kind](self.path, rel, dest)
-            except (OSError, ValueError, KeyError, TypeError, LakeError):
-                continue  # changed or damaged while read: not shared
-        return size
+        return copy_complete(self.path, dest)
 
     # ----- checkpoints ------------------------------------------------------------------
     def _pointer(self, name: str) -> Path:
@@ -195,6 +191,18 @@ class WorkArea:
 
 
 # ----- copying complete entries (WorkArea.copy_complete) ------------------------------------
+def copy_complete(root: Path, dest: Path) -> int:
+    """:meth:`WorkArea.copy_complete` of the work folder ``root``, which it neither makes nor
+    changes (it may be gone: then nothing is copied)."""
+    size = 0
+    for rel, kind in _complete_entries(root):
+        try:
+            size += _COPY[kind](root, rel, dest)
+        except (OSError, ValueError, KeyError, TypeError, LakeError):
+            continue  # changed or damaged while read: not shared
+    return size
+
+
 def _complete_entries(root: Path) -> Iterator[tuple[str, str]]:
     """``(name, "unit" | "file" | "checkpoint")`` of every entry under ``root`` that has its
     seal or pointer; temporary entries and symlinks are neither listed nor followed."""
@@ -234,9 +242,21 @@ def _copy_checked(source: Path, target: Path, entry: dict) -> int:
     return int(entry["bytes"])
 
 
-def _copy_seal(source: Path, target: Path) -> int:
-    """Copy a seal or pointer as it was read (so a seal checked is the seal written)."""
-    data = source.read_bytes()
+def _read_seal(root: Path, name: str) -> tuple[bytes, Any]:
+    """A seal or pointer under ``root``: a plain file with no symlink on its way, its size
+    capped, read once, so the bytes written with a copy are the bytes it was checked against
+    (a checkpoint replaced while it is copied leaves a copy that fails its check, never a
+    pointer to a file the copy does not hold)."""
+    path = inside(root, name)
+    if not path.is_file():
+        raise LakeError(f"{name}: not a plain file")
+    check_count("DOCUMENT_BYTES", path.stat().st_size, f"{name} (bytes)")
+    data = path.read_bytes()
+    return data, loads_json(data, name)
+
+
+def _write_seal(dest: Path, name: str, data: bytes) -> int:
+    target = inside(dest, name)
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_bytes(data)
     return len(data)
@@ -244,30 +264,30 @@ def _copy_seal(source: Path, target: Path) -> int:
 
 def _copy_unit(root: Path, name: str, dest: Path) -> int:
     folder, target = inside(root, name), inside(dest, name)
-    files = json.loads((folder / UNIT_SEAL).read_text())["files"]
+    data, seal = _read_seal(root, f"{name}/{UNIT_SEAL}")
+    files = seal["files"]
     held = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if not p.is_dir()}
-    if held != {*files, UNIT_SEAL}:
+    if not isinstance(files, dict) or held != {*files, UNIT_SEAL}:
         raise LakeError(f"{name}: its files are not the ones its seal lists")
     try:
         size = sum(_copy_checked(inside(folder, f), inside(target, f), e) for f, e in files.items())
-        return size + _copy_seal(folder / UNIT_SEAL, target / UNIT_SEAL)
+        return size + _write_seal(dest, f"{name}/{UNIT_SEAL}", data)
     except BaseException:
         remove_tree(target)  # no half unit: a folder without its seal would block a rewrite
         raise
 
 
 def _copy_file_unit(root: Path, name: str, dest: Path) -> int:
-    seal = inside(root, f"{name}.seal")
-    size = _copy_checked(inside(root, name), inside(dest, name), json.loads(seal.read_text()))
-    return size + _copy_seal(seal, inside(dest, f"{name}.seal"))
+    data, entry = _read_seal(root, f"{name}.seal")
+    size = _copy_checked(inside(root, name), inside(dest, name), entry)
+    return size + _write_seal(dest, f"{name}.seal", data)
 
 
 def _copy_checkpoint(root: Path, name: str, dest: Path) -> int:
-    pointer = inside(root, f"{name}.json")
-    doc = json.loads(pointer.read_text())
+    data, doc = _read_seal(root, f"{name}.json")
     file = check_file_name(doc["file"])
     size = _copy_checked(inside(root, file), inside(dest, file), doc)
-    return size + _copy_seal(pointer, inside(dest, f"{name}.json"))
+    return size + _write_seal(dest, f"{name}.json", data)
 
 
 _COPY: dict[str, Callable[[Path, str, Path], int]] = {

@@ -168,8 +168,7 @@ def test_a_killed_meta_training_resumes_from_its_last_checkpoint(
     there, the one the stage takes between points (every OMRL_CHECKPOINT_S; here every step)."""
     import pldmm.stages.policies as policies
 
-    if between:
-        monkeypatch.setattr(policies, "OMRL_CHECKPOINT_S", 0.0)
+    every = policies.OMRL_CHECKPOINT_S
     import contextlib
     import shutil
     from pathlib import Path
@@ -213,7 +212,10 @@ def test_a_killed_meta_training_resumes_from_its_last_checkpoint(
             self.lines.append(message)
 
     for code in ("focal", "macaw", "merpo"):
+        monkeypatch.setattr(policies, "OMRL_CHECKPOINT_S", every)  # the reference: as shipped
         run_stage(make_context(whole, spec, Reporter(False)), code)
+        if between:  # the killed run checkpoints after every step, between the curve's points
+            monkeypatch.setattr(policies, "OMRL_CHECKPOINT_S", 0.0)
         fresh = Lake(tmp_path / f"fresh-{code}")
         for stage in ("behavior", "collect"):
             k = plan(spec)[stage]

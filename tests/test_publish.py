@@ -281,7 +281,10 @@ def test_an_interrupted_stage_published_with_work_resumes_on_the_next_machine(
 
 def test_damaged_or_symlinked_published_work_is_not_restored(interrupted, tiny_run, tmp_path):
     """Published work is untrusted: a checkpoint whose bytes no longer match its pointer,
-    and entries that are symlinks, are not copied; the stage starts over, nothing half-made."""
+    and complete entries reached through symlinks (a unit folder, a unit's seal, a pointer and
+    its file), are not copied; the stage starts over, nothing half-made."""
+    from pldmm.lake.work import WorkArea
+
     _, results, k = interrupted
     _, spec, _ = tiny_run
     published = results / "_work" / "models" / k.key
@@ -289,12 +292,20 @@ def test_damaged_or_symlinked_published_work_is_not_restored(interrupted, tiny_r
     data = bytearray(state.read_bytes())
     data[len(data) // 2] ^= 0xFF
     state.write_bytes(bytes(data))
-    outside = tmp_path / "outside"
-    outside.mkdir()
-    (outside / "secret.json").write_text("{}")
-    (outside / "secret.json.seal").write_text(json.dumps({"bytes": 2, "sha256": "0" * 64}))
-    (published / "linked").symlink_to(outside, target_is_directory=True)
-    (published / "note.json").symlink_to(outside / "secret.json")
+    outside = WorkArea(tmp_path / "outside")  # complete entries, each valid where it lies
+    outside.save_checkpoint("evil", {"x": torch.zeros(2)})
+    with outside.write_unit("linked") as tmp:
+        (tmp / "a.txt").write_text("a")
+    with outside.write_unit("sealed") as tmp:
+        (tmp / "a.txt").write_text("a")
+    assert outside.load_checkpoint("evil") is not None and outside.unit("linked") is not None
+    evil_pt = next(outside.path.glob("evil.*.pt"))
+    (published / "linked").symlink_to(outside.path / "linked", target_is_directory=True)
+    (published / "evil.json").symlink_to(outside.path / "evil.json")
+    (published / evil_pt.name).symlink_to(evil_pt)
+    (published / "sealed").mkdir()  # a real folder whose seal is a link
+    (published / "sealed" / "a.txt").write_text("a")
+    (published / "sealed" / "_unit.json").symlink_to(outside.path / "sealed" / "_unit.json")
     res = _cli("lake", "restore", "--from", str(results), "--lake", str(tmp_path / "second"))
     assert res.exit_code == 0, res.output
     assert "unfinished" not in res.output
@@ -364,17 +375,47 @@ def test_a_lean_publish_leaves_out_what_was_read_and_the_restored_sweep_makes_no
     res = _cli("lake", "publish", str(path), "--lake", str(work), "--to", str(results), "--lean")
     assert res.exit_code == 0, res.output
     dst = Lake(results)
-    kinds = {a.kind: a for a in dst.list()}
-    for kind in ("models", "datasets"):
-        assert not_published(kinds[kind].manifest), kind  # the weights, the transitions
-    assert not not_published(kinds["evals"].manifest) and not not_published(
-        kinds["adapted"].manifest
-    )
+    by_stage = {a.manifest["inputs"]["stage"]: a for a in dst.list()}
+    assert set(by_stage) == {"behavior", "collect", "train", "adapt", "evaluate"}
+    for stage in ("behavior", "collect", "train"):  # the policy, the transitions, the weights
+        assert not_published(by_stage[stage].manifest), stage
+    for stage in ("adapt", "evaluate"):
+        assert not not_published(by_stage[stage].manifest), stage
     report = _cli("report", str(path), "--lake", str(results), "--out", str(tmp_path / "r"))
     assert report.exit_code == 0, report.output
     res = _cli("lake", "restore", "--from", str(results), "--lake", str(tmp_path / "second"))
     assert res.exit_code == 0, res.output
     cmd = ["sweep", "run", str(path), "--lake", str(tmp_path / "second"), "--json", "-q"]
     doc = json.loads(_cli(*cmd).stdout)
-    assert doc["units"]["done"] == 0 and doc["units"]["not needed"] == 3  # behavior, data, model
+    assert doc["units"]["done"] == 0 and doc["units"]["not_needed"] == 3  # behavior, data, model
     assert all(c["state"] == "done" for c in doc["cells"])
+
+
+def test_a_sweep_restored_from_a_partial_publish_remakes_nothing_with_published(tmp_path, tiny_doc):
+    """Where the size rule left even the products' payload out (HalfCheetah's evaluate error
+    files), restore skips those artifacts; `sweep run --published results` counts them as
+    made, and remakes nothing, while without it the sweep makes them again."""
+    from test_sweep import write_sweep
+
+    path, work = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0]\n"), tmp_path / "work"
+    assert _cli("sweep", "run", str(path), "--lake", str(work), "-q").exit_code == 0
+    results = tmp_path / "results"
+    args = ["--lake", str(work), "--to", str(results), "--max-file-mb", "0"]
+    assert _cli("lake", "publish", str(path), *args).exit_code == 0
+    assert any(not_published(a.manifest) for a in Lake(results).list("evals"))
+    assert (
+        _cli("lake", "restore", "--from", str(results), "--lake", str(tmp_path / "w")).exit_code
+        == 0
+    )
+    held = ["--lake", str(tmp_path / "w"), "--published", str(results)]
+    plan = json.loads(_cli("sweep", "plan", str(path), *held, "--json").stdout)
+    assert plan["units"]["missing"] == 0 and plan["units"]["published"] >= 1, plan["units"]
+    doc = json.loads(_cli("sweep", "run", str(path), *held, "--json", "-q").stdout)
+    assert doc["units"]["done"] == 0 and all(c["state"] == "done" for c in doc["cells"])
+    status = json.loads(_cli("sweep", "status", str(path), *held, "--json").stdout)
+    assert status["counts"]["done"] == 1
+    bad = _cli("sweep", "plan", str(path), "--lake", str(tmp_path / "w"), "--published", str(work))
+    assert bad.exit_code == 2 and "is not a published lake" in bad.output
+    doc = json.loads(_cli("sweep", "run", str(path), "--lake", str(tmp_path / "w"), "--json",
+                          "-q").stdout)  # fmt: skip
+    assert doc["units"]["done"] >= 1  # without it, the sweep makes them again

@@ -217,7 +217,13 @@ def test_plan_and_status_before_running(tmp_path, tiny_doc):
     res = runner.invoke(app, ["sweep", "plan", str(path), "--lake", str(tmp_path / "l"), "--json"])
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
-    assert doc["units"] == {"total": 16, "cached": 0, "not_needed": 0, "missing": 16}
+    assert doc["units"] == {
+        "total": 16,
+        "cached": 0,
+        "not_needed": 0,
+        "published": 0,
+        "missing": 16,
+    }
     assert doc["estimated_cpu_seconds"] > 0
     assert all(e["rate_from"] == "default" for c in doc["cells"] for e in c["stages"].values())
     res = runner.invoke(
@@ -311,7 +317,7 @@ def test_a_unit_whose_products_are_all_in_the_lake_is_not_remade(tmp_path, tiny_
     assert plan["cells"][0]["stages"]["train"].get("not_needed") is True
     assert plan["estimated_cpu_seconds"] == 0
     doc = json.loads(runner.invoke(app, cmd).stdout)
-    assert doc["units"]["not needed"] == 1 and doc["units"]["done"] == 0
+    assert doc["units"]["not_needed"] == 1 and doc["units"]["done"] == 0
     assert not lake.exists(train.kind, train.key)
     status = runner.invoke(app, ["sweep", "status", str(path), "--lake", str(lake_dir), "--json"])
     assert json.loads(status.stdout)["counts"]["done"] == 1
@@ -321,5 +327,32 @@ def test_a_unit_whose_products_are_all_in_the_lake_is_not_remade(tmp_path, tiny_
         k = keys[stage]
         shutil.rmtree(lake.path(k.kind, k.key))
     doc = json.loads(runner.invoke(app, cmd).stdout)
-    assert doc["units"]["done"] == 3 and doc["units"]["not needed"] == 0
+    assert doc["units"]["done"] == 3 and doc["units"]["not_needed"] == 0
     assert all(lake.exists(k.kind, k.key) for k in keys.values())
+
+
+def test_unit_status_remakes_the_whole_upstream_of_what_is_to_be_made():
+    """A stage may read any artifact upstream of its inputs (evaluate reads the model through
+    adapt's), so a unit to be made keeps everything above it needed, cached or not."""
+    from pldmm.engine.sweep import NOT_NEEDED, PUBLISHED, Unit, unit_status
+
+    def chain(*names):  # a -> b -> c ...: each reads the one before
+        return {
+            n: Unit("s", n, "models", 0, (names[i - 1],) if i else ()) for i, n in enumerate(names)
+        }
+
+    units = chain("data", "model", "adapt", "evaluate")
+    # the evaluate is missing: the model it reads through the cached adapt is remade
+    got = unit_status(units, cached={"adapt"})
+    assert got == {"evaluate": "pending", "adapt": "cached", "model": "pending", "data": "pending"}
+    # the evaluate is in the lake: nothing above it is needed
+    got = unit_status(units, cached={"evaluate", "adapt"})
+    assert got["model"] == got["data"] == NOT_NEEDED
+    # the evaluate is held by a published lake: published, and nothing is made
+    got = unit_status(units, cached=set(), held={"evaluate"})
+    assert got == {
+        "evaluate": PUBLISHED,
+        "adapt": NOT_NEEDED,
+        "model": NOT_NEEDED,
+        "data": NOT_NEEDED,
+    }

@@ -102,13 +102,20 @@ def consumed(lake: Lake, targets: list[str]) -> set[str]:
     as not needed when they are missing, :func:`pldmm.engine.sweep.not_needed`)."""
     readers: dict[str, set[str]] = {}
     kinds: dict[str, str] = {}
+    imported: set[str] = set()  # never remade: their payload always goes in
     for path in _files(targets):
         for keys in planned_keys(path):
             for k in keys.values():
                 kinds[k.key] = k.kind
+                if k.inputs.get("stage") == "import":
+                    imported.add(k.key)
                 for up in k.inputs.get("upstream", {}).values():
                     readers.setdefault(up, set()).add(k.key)
-    return {key for key, below in readers.items() if all(lake.exists(kinds[r], r) for r in below)}
+    return {
+        key
+        for key, below in readers.items()
+        if key not in imported and all(lake.exists(kinds[r], r) for r in below)
+    }
 
 
 def publish_targets(

@@ -55,6 +55,7 @@ import itertools
 import json
 import math
 from collections.abc import Callable, Iterable
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -259,25 +260,52 @@ def units_of(sweep: Sweep) -> dict[str, Unit]:
 
 # ----- scheduling -------------------------------------------------------------------------
 NOT_NEEDED = "not needed"  # missing, but everything made from it is committed
-FINISHED = ("done", "cached", NOT_NEEDED)
+PUBLISHED = "published"  # missing here, held by a published lake, and nothing left reads it
+FINISHED = ("done", "cached", NOT_NEEDED, PUBLISHED)
 
 
-def not_needed(units: dict[str, Unit], have: set[str]) -> set[str]:
-    """The missing units (not in ``have``) whose every dependent unit is in ``have`` or itself
-    not needed: nothing left to make reads them. A unit nothing depends on (an evaluate, a
-    policy stage) is a product and always needed. This is what lets a lake restored from a
-    published one (:mod:`pldmm.lake.publish`, whose size rule leaves bulky models and
-    datasets out) resume a sweep without remaking what its finished cells were made from."""
+def unit_status(
+    units: dict[str, Unit], cached: AbstractSet[str], held: AbstractSet[str] = frozenset()
+) -> dict[str, str]:
+    """Each unit's status before anything runs: ``cached`` (in the working lake), else
+    ``pending`` (to be made) when a unit to be made lies downstream of it (a stage may read
+    any artifact upstream of its inputs), or when it is a product
+    (nothing reads it: an evaluate, a policy stage) that no lake holds; else ``published``
+    (``held``: a published lake has it, its payload perhaps left out, and nothing left to
+    make reads it), else ``not needed`` (every unit that reads it is finished).
+
+    This is what lets a lake restored from a published one (:mod:`pldmm.lake.publish`,
+    whose size rule and ``--lean`` leave bulky payloads out, so those artifacts are not
+    restored) resume a sweep without remaking what its finished cells were made from; a unit
+    is remade as soon as something that reads it is to be made."""
     dependents: dict[str, list[str]] = {}
     for key, u in units.items():
         for d in u.deps:
             dependents.setdefault(d, []).append(key)
-    out: set[str] = set()
+    status: dict[str, str] = {}
+    read: dict[str, bool] = {}  # whether a unit to be made reads it, directly or through others
     for key in reversed(list(units)):  # units_of lists upstream first: dependents decide first
         below = dependents.get(key, [])
-        if key not in have and below and all(d in have or d in out for d in below):
-            out.add(key)
-    return out
+        # a stage may read any artifact upstream of its own inputs (evaluate reads the model
+        # through adapt's), so what a pending unit needs is its whole upstream closure
+        read[key] = any(status[d] == "pending" or read[d] for d in below)
+        if key in cached:
+            status[key] = "cached"
+        elif read[key]:
+            status[key] = "pending"
+        elif key in held:
+            status[key] = PUBLISHED
+        elif below:
+            status[key] = NOT_NEEDED
+        else:
+            status[key] = "pending"
+    return status
+
+
+def not_needed(units: dict[str, Unit], have: set[str]) -> set[str]:
+    """The missing units (not in ``have``) whose every dependent unit is in ``have`` or itself
+    not needed (:func:`unit_status`)."""
+    return {k for k, s in unit_status(units, have).items() if s == NOT_NEEDED}
 
 
 @dataclass
@@ -327,22 +355,25 @@ def run_sweep(
     lake_uri: str,
     executor: Executor,
     on_event: Callable[[str, Unit, SweepState], None] | None = None,
+    published=None,
 ) -> SweepState:
     """Run every missing unit of ``sweep`` on ``executor``; return the final state.
 
-    Units whose artifact is committed count as ``cached``; a failed unit marks everything
-    downstream of it ``blocked`` and the rest of the sweep goes on.
+    Units whose artifact is committed count as ``cached``; those that nothing left to make
+    reads count as ``not needed``, or ``published`` when the published lake ``published``
+    holds them (:func:`unit_status`); a failed unit marks everything downstream of it
+    ``blocked`` and the rest of the sweep goes on.
     """
     from pldmm.engine.provenance import current_command
 
     command = current_command()
     units = units_of(sweep)
     state = SweepState(units)
-    for key, u in units.items():
-        if lake.exists(u.kind, key):
-            state.status[key] = "cached"
-    for key in not_needed(units, {k for k, s in state.status.items() if s == "cached"}):
-        state.status[key] = NOT_NEEDED
+    cached = {key for key, u in units.items() if lake.exists(u.kind, key)}
+    held = {key for key, u in units.items() if published and published.exists(u.kind, key)}
+    for key, s in unit_status(units, cached, held).items():
+        if s != "pending":
+            state.status[key] = s
     for key, u in units.items():
         if u.imported and key not in state.status:
             state.status[key] = "failed"
@@ -425,14 +456,14 @@ def sweep_results(sweep: Sweep, lake) -> list[dict]:
     return out
 
 
-def lake_state(sweep: Sweep, lake) -> SweepState:
-    """What the lake alone says: each unit committed (``cached``) or not (``pending``)."""
+def lake_state(sweep: Sweep, lake, published=None) -> SweepState:
+    """What the lakes alone say: each unit's :func:`unit_status` (``published``: a published
+    lake whose artifacts count as made where nothing left reads them)."""
     units = units_of(sweep)
     state = SweepState(units)
-    for key, u in units.items():
-        state.status[key] = "cached" if lake.exists(u.kind, key) else "pending"
-    for key in not_needed(units, {k for k, s in state.status.items() if s == "cached"}):
-        state.status[key] = NOT_NEEDED
+    cached = {key for key, u in units.items() if lake.exists(u.kind, key)}
+    held = {key for key, u in units.items() if published and published.exists(u.kind, key)}
+    state.status.update(unit_status(units, cached, held))
     return state
 
 

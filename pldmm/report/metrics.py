@@ -106,6 +106,11 @@ def readings_note(art: Artifact) -> dict:
     return {"readings": out} if out else {}
 
 
+def _number(x: object) -> bool:
+    """A summary's mean or std: a number (not a bool; NaN where it was not finite) or None."""
+    return x is None or (isinstance(x, (int, float)) and not isinstance(x, bool))
+
+
 def _noted_readings(art: Artifact) -> dict[str, tuple[dict[str, dict], int]]:
     """The published note's readings (:func:`readings_note`) that are well formed: every
     reading's summary with a number or None as mean and std, a count of episodes."""
@@ -116,11 +121,12 @@ def _noted_readings(art: Artifact) -> dict[str, tuple[dict[str, dict], int]]:
         if not isinstance(entry, dict) or not isinstance(entry.get("readings"), dict):
             continue
         readings, episodes = entry["readings"], entry.get("episodes")
-        if set(readings) != set(READINGS) or not isinstance(episodes, int) or episodes < 0:
+        if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 0:
+            continue
+        if set(readings) != set(READINGS):
             continue
         if all(
-            isinstance(r, dict)
-            and all(k in r and isinstance(r[k], (int, float, type(None))) for k in ("mean", "std"))
+            isinstance(r, dict) and all(k in r and _number(r[k]) for k in ("mean", "std"))
             for r in readings.values()
         ):
             out[name] = ({n: dict(r) for n, r in readings.items()}, episodes)
