@@ -73,8 +73,9 @@ def lake_publish(
         bool,
         typer.Option(
             "--work",
-            help="Also the checkpoints and finished units of the files' unfinished stages "
-            "(a run under way), so that the next machine resumes them after restore.",
+            help="Also the checkpoints and the finished units under _work of the files' "
+            "unfinished stages (a run under way), so that the next machine resumes them after "
+            "restore; the shelved evaluate and PPO units of _units are not published.",
         ),
     ] = False,
     lean: Annotated[

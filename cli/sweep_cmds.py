@@ -123,7 +123,8 @@ def _plan_doc(sweep: Sweep, lake, published: Lake | None = None) -> dict:
 def _spent_line(doc: dict) -> str:
     timed, resumed = doc["spent_units"]["timed"], doc["spent_units"]["resumed"]
     line = f"spent so far: {_hms(doc['spent_cpu_seconds'])} of CPU time over {timed} timed units"
-    return line + (f" ({resumed} resumed: only their time after the resume)" if resumed else "")
+    partial = f" ({resumed} partial: resumed or fed by shelved units, only their own time)"
+    return line + (partial if resumed else "")
 
 
 @sweep_app.command("plan")
