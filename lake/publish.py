@@ -364,11 +364,17 @@ def publish_work(src: Lake, dst: Lake, refs: Iterable[tuple[str, str]]) -> list[
             )
         if size:
             out.append(Copied(kind, key, "work", size))
+    prune_work(dst)
+    return out
+
+
+def prune_work(dst: Lake) -> None:
+    """Remove the published work of every key whose artifact the published lake ``dst`` now
+    holds (stale: the stage finished and was published since)."""
     for kind, key in published_work(dst):
         if dst.exists(kind, key):
             with dst.lease(kind, key):
                 remove_tree(dst.root / "_work" / kind / key)
-    return out
 
 
 def restore_work(

@@ -272,9 +272,8 @@ def test_an_interrupted_stage_published_with_work_resumes_on_the_next_machine(
     b = torch.load(lake.get(k.kind, k.key).file("model.pt"), weights_only=True)
     for name in a:
         torch.testing.assert_close(a[name], b[name])
-    # once the artifact is published, its published work goes
-    res = _cli("lake", "publish", str(toml), "--lake", str(second.root), "--to", str(results),
-               "--work")  # fmt: skip
+    # once the artifact is published, its published work goes (with or without --work)
+    res = _cli("lake", "publish", str(toml), "--lake", str(second.root), "--to", str(results))
     assert res.exit_code == 0, res.output
     assert Lake(results).exists(k.kind, k.key) and not published.exists()
 

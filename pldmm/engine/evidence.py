@@ -25,6 +25,7 @@ from pldmm.lake.errors import MissingArtifactError
 from pldmm.lake.publish import (
     Copied,
     PublishRule,
+    prune_work,
     publish,
     publish_work,
     restore,
@@ -138,7 +139,10 @@ def publish_targets(
         return LEAN if a.kind in LEAN_KINDS and a.key in done_with else base
 
     done = publish(src, dst, resolve(src, targets), rule_of, derive=readings_note)
-    return done + (publish_work(src, dst, unfinished(src, targets)) if work else [])
+    if not work:
+        prune_work(dst)  # what an earlier --work left of stages published now
+        return done
+    return done + publish_work(src, dst, unfinished(src, targets))
 
 
 def restore_targets(src: Lake, dst: Lake, targets: list[str]) -> list[Copied]:
