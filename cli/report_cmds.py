@@ -33,6 +33,22 @@ def _keys(files: list[Path]) -> tuple[set[str], set[str]] | tuple[None, None]:
     return evals, datasets
 
 
+def _progress(files: list[Path], lake) -> str | None:
+    """How many cells of the named pipelines and sweeps ``lake`` holds every artifact of (a
+    published lake holds them without their payload where it was left out), as one line for
+    claims.md; None without files."""
+    if not files:
+        return None
+    cells = [keys for f in files if (p := named_file(f)) for keys in planned_keys(p)]
+    done = sum(all(lake.exists(k.kind, k.key) for k in keys.values()) for keys in cells)
+    units = {k.key: k for keys in cells for k in keys.values()}
+    held = sum(lake.exists(k.kind, k.key) for k in units.values())
+    return (
+        f"Progress: {done} of {len(cells)} cells complete ({held} of {len(units)} units) in "
+        "the lake read."
+    )
+
+
 @app.command()
 @guarded
 def report(
@@ -68,7 +84,8 @@ def report(
         raise PipelineError(f"--format {bad[0]!r} is not one of html, md")
     evals, datasets = _keys(files or [])
     opened = [open_lake(uri, create=False) for uri in (lakes or [DEFAULT_LAKE])]
-    rep = build(read_lakes(opened), out_dir, evals, datasets, formats)
+    lake = read_lakes(opened)
+    rep = build(lake, out_dir, evals, datasets, formats, _progress(files or [], lake))
     for line in rep.skipped:
         typer.echo(f"warning: {line}", err=True)
     n = rep.counts

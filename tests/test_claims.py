@@ -173,6 +173,8 @@ def test_the_smoke_protocol_runs_publishes_and_is_decided_from_the_published_lak
     row = next(line for line in text.splitlines() if line.startswith("| C6 |"))
     assert re.search(r"\*\*(holds|fails|inconclusive|floor)\*\*", row), row
     assert "| 2 | 0, 1 |" in text  # two seeds behind the comparisons
+    cells = len(load_sweep(sweep).cells)
+    assert f"Progress: {cells} of {cells} cells complete" in text  # the whole smoke protocol
 
 
 def test_docs_claims_md_is_what_the_report_regenerates_from_results(tmp_path):
@@ -180,10 +182,12 @@ def test_docs_claims_md_is_what_the_report_regenerates_from_results(tmp_path):
     if not results.is_dir():
         pytest.skip("no results/ in this checkout")
     committed = (REPO / "docs" / "claims.md").read_text()
-    from pldmm.cli.report_cmds import _keys
+    from pldmm.cli.report_cmds import _keys, _progress
 
-    evals, datasets = _keys([REPO / "pipelines" / "sweeps" / "claims.toml"])  # the protocol's
-    build(Lake(results, create=False), tmp_path, evals, datasets, formats=("md",))
+    protocol = [REPO / "pipelines" / "sweeps" / "claims.toml"]
+    evals, datasets = _keys(protocol)  # the protocol's
+    lake = Lake(results, create=False)
+    build(lake, tmp_path, evals, datasets, formats=("md",), progress=_progress(protocol, lake))
     assert (tmp_path / "claims.md").read_text() == committed, (
         "docs/claims.md is out of date: pldmm report pipelines/sweeps/claims.toml --lake "
         "results --out R --format md, then copy R/claims.md to docs/claims.md"

@@ -376,8 +376,9 @@ def _claims_markdown(claims: list[cl.ClaimResult], level: int) -> list[str]:
     return [*lines, ""]
 
 
-def claims_markdown(claims: list[cl.ClaimResult]) -> str:
-    """``DIR/claims.md``: the claims alone, deterministic (no times), for docs/claims.md."""
+def claims_markdown(claims: list[cl.ClaimResult], progress: str | None = None) -> str:
+    """``DIR/claims.md``: the claims alone, deterministic (no times), for docs/claims.md;
+    ``progress``, a line on how much of the named runs the lake holds, under the heading."""
     head = [
         "# The paper's claims, decided",
         "",
@@ -386,6 +387,7 @@ def claims_markdown(claims: list[cl.ClaimResult]) -> str:
         "results lake `results/`; the protocol and its rule are docs/claims-protocol.md. Do "
         "not edit by hand: a test regenerates it.",
         "",
+        *([progress, ""] if progress else []),
     ]
     return "\n".join(head + _claims_markdown(claims, level=2))
 
@@ -521,8 +523,10 @@ def build(
     keys: set[str] | None = None,
     datasets: set[str] | None = None,
     formats: tuple[str, ...] = ("html", "md"),
+    progress: str | None = None,
 ) -> Report:
-    """Read the lake (only the evaluate artifacts in ``keys`` if given) and write the report."""
+    """Read the lake (only the evaluate artifacts in ``keys`` if given) and write the report
+    (``progress``: a line for claims.md on how much of the named runs the lake holds)."""
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     figures_dir = out / "figures"
@@ -545,7 +549,7 @@ def build(
     rep = Report(**{**rep.__dict__, "seconds": time.perf_counter() - t0})
     if "md" in formats:
         (out / "report.md").write_text(_markdown(rep))
-        (out / "claims.md").write_text(claims_markdown(decided))
+        (out / "claims.md").write_text(claims_markdown(decided, progress))
     if "html" in formats:
         (out / "index.html").write_text(_html(rep))
     return rep
