@@ -111,7 +111,8 @@ def lake_verify(
     absent = [a for a in arts if not_published(a.manifest)]
     note = (
         f", {len(absent)} not published in full ("
-        f"{sum(len(not_published(a.manifest)) for a in absent)} files left out by the size rule)"
+        f"{sum(len(not_published(a.manifest)) for a in absent)} files left out by the "
+        "publish rule: size, or --lean)"
         if absent
         else ""
     )

@@ -45,7 +45,7 @@ def _report(done: list[Copied], as_json: bool, extra: dict) -> None:
     copied = sum(c.bytes for c in done if c.status == "copied")
     typer.echo(
         f"{count['copied']} copied ({copied / 1e6:.2f} MB, {gone} files "
-        f"left out by the size rule), {count['present']} already there, "
+        f"left out by the publish rule), {count['present']} already there, "
         f"{count['skipped']} skipped (payload not published)"
     )
     if work := [c for c in done if c.status == "work"]:
