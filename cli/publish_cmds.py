@@ -54,6 +54,12 @@ def _report(done: list[Copied], as_json: bool, extra: dict) -> None:
             f"({sum(c.bytes for c in work) / 1e6:.2f} MB): "
             + ", ".join(f"{c.kind}/{c.key[:12]}" for c in work)
         )
+    if units := [c for c in done if c.status == "units"]:
+        typer.echo(
+            f"{len(units)} shelves of unfinished stages' finished units "
+            f"({sum(c.bytes for c in units) / 1e6:.2f} MB): "
+            + ", ".join(f"_units/{c.kind}/{c.key[:12]}" for c in units)
+        )
     for k, v in extra.items():
         typer.echo(f"{k}: {v}")
 
@@ -73,9 +79,10 @@ def lake_publish(
         bool,
         typer.Option(
             "--work",
-            help="Also the checkpoints and the finished units under _work of the files' "
-            "unfinished stages (a run under way), so that the next machine resumes them after "
-            "restore; the shelved evaluate and PPO units of _units are not published.",
+            help="Also the resumable state of the files' unfinished stages (a run under "
+            "way): their checkpoints and units under _work, and the shelves of finished units "
+            "under _units they filled (evaluate's episodes, PPO's runs), so that the next "
+            "machine resumes them after restore.",
         ),
     ] = False,
     lean: Annotated[

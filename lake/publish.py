@@ -22,8 +22,10 @@ It differs in two ways:
 * **Unfinished stages travel as their resumable state** when asked (:func:`publish_work`): the
   complete checkpoints and units under ``_work/<kind>/<key>/`` of a key that is not committed
   yet, each re-hashed against its pointer or seal (:meth:`~pldmm.lake.work.WorkArea.copy_complete`),
-  so a long stage killed by the end of a session resumes on the next machine. A key's published
-  work goes once its artifact is published.
+  so a long stage killed by the end of a session resumes on the next machine, with the
+  shelves of finished units (``_units/<kind>/<identity>/``) that name the key as a user
+  (evaluate's episodes, PPO's runs: :meth:`~pldmm.lake.work.WorkArea.add_user`). A key's
+  published work goes once its artifact is published, and a shelf once all its users are.
 * **No stage runs on it**: its marker says ``"published": true`` and the pipelines refuse it
   (a stage would find a dataset without its transitions). :func:`restore` copies its
   *complete* artifacts into a working lake, where a rerun of the same pipelines or sweep finds
@@ -60,7 +62,7 @@ from .errors import LakeError, MissingArtifactError
 from .names import KEY, inside
 from .store import KINDS, MANIFEST, MARKER, SCHEMA_VERSION, Artifact, Lake
 from .store import not_published as left_out
-from .work import copy_complete, holds_work
+from .work import copy_complete, holds_units, holds_work, shelf_users
 
 ALWAYS = ("*.json", "latents.pt")  # what the report reads (errors/*.npz: see PublishRule)
 MAX_FILE_BYTES = 2 * 1024 * 1024
@@ -136,7 +138,9 @@ class Copied:
 
     kind: str
     key: str
-    status: str  # "copied" | "present" | "skipped" | "work" (an unfinished stage's state)
+    # "copied" | "present" | "skipped" | "work" (an unfinished stage's state; key: its key)
+    # | "units" (a shelf of finished units an unfinished stage filled; key: its identity)
+    status: str
     bytes: int
     left_out: tuple[str, ...] = ()
     why: str = ""
@@ -280,23 +284,27 @@ def restore(src: Lake, dst: Lake, artifacts: Iterable[Artifact] | None = None) -
     return out
 
 
-def _work_folder(lake: Lake, kind: str) -> Path:
-    """``lake``'s ``_work/<kind>`` folder, refused if it or ``_work`` is a symlink (a published
-    lake comes from a clone: what it links to is not the lake's)."""
-    for folder in (lake.root / "_work", lake.root / "_work" / kind):
+WORK, UNITS = "_work", "_units"  # an unfinished key's state; the shelves of finished units
+
+
+def _area_folder(lake: Lake, area: str, kind: str) -> Path:
+    """``lake``'s ``<area>/<kind>`` folder (``_work`` or ``_units``), refused if it or
+    ``<area>`` is a symlink (a published lake comes from a clone: what it links to is not the
+    lake's)."""
+    for folder in (lake.root / area, lake.root / area / kind):
         if folder.is_symlink():
             raise LakeError(f"{folder} is a symlink; a lake's work folders are plain folders")
-    return lake.root / "_work" / kind
+    return lake.root / area / kind
 
 
-def _put_work(src: Path, dst: Lake, kind: str, key: str, replace: bool, wanted=lambda: True) -> int:
-    """Copy the complete entries of the work folder ``src`` into ``dst``'s ``_work/kind/key``
-    through a temporary folder and one rename (the previous state, if ``replace``, goes to the
-    trash first); 0 when nothing complete was there, or ``wanted()`` says no after the copy
-    (and nothing is written). A key folder holding nothing counts as absent."""
-    folder = _work_folder(dst, kind)
+def _put_complete(src: Path, folder: Path, name: str, replace: bool, wanted=lambda: True) -> int:
+    """Copy the complete entries of the work folder ``src`` into ``folder/name`` (a key's
+    ``_work`` folder or a shelf) through a temporary folder and one rename (the previous
+    state, if ``replace``, goes to the trash first); 0 when nothing complete was there, or
+    ``wanted()`` says no after the copy (and nothing is written). A folder holding nothing
+    counts as absent."""
     folder.mkdir(parents=True, exist_ok=True)
-    final, tmp = folder / key, folder / unique_name(TMP, key)
+    final, tmp = folder / name, folder / unique_name(TMP, name)
     tmp.mkdir()
     try:
         size = copy_complete(src, tmp)
@@ -312,7 +320,7 @@ def _put_work(src: Path, dst: Lake, kind: str, key: str, replace: bool, wanted=l
             if not replace:
                 remove_tree(tmp)
                 return 0
-            trash = folder / unique_name(TRASH, key)
+            trash = folder / unique_name(TRASH, name)
             os.rename(final, trash)
             os.rename(tmp, final)
             remove_tree(trash)
@@ -325,14 +333,27 @@ def _put_work(src: Path, dst: Lake, kind: str, key: str, replace: bool, wanted=l
     return size
 
 
-def published_work(lake: Lake) -> list[tuple[str, str]]:
-    """``(kind, key)`` of every key folder under ``lake``'s ``_work/`` (symlinks, stray
-    files and other names are not keys' folders and are not listed)."""
+def _put_area(
+    src: Lake, dst: Lake, area: str, kind: str, name: str, replace: bool, wanted=lambda: True
+) -> list[Copied]:
+    """:func:`_put_complete` of ``src``'s ``<area>/<kind>/<name>`` into ``dst``'s, under
+    ``dst``'s lease of it (not ``src``'s: its writer may be running, and is only read); the
+    entry of what was copied, if anything."""
+    lease = dst.lease if area == WORK else dst.unit_lease
+    with lease(kind, name):
+        folder = _area_folder(dst, area, kind)
+        size = _put_complete(src.root / area / kind / name, folder, name, replace, wanted)
+    return [Copied(kind, name, "work" if area == WORK else "units", size)] if size else []
+
+
+def _listed(lake: Lake, area: str) -> list[tuple[str, str]]:
+    """``(kind, name)`` of every key-named folder under ``lake``'s ``<area>/<kind>/``
+    (symlinks, stray files and other names are not listed)."""
     out: list[tuple[str, str]] = []
-    if (lake.root / "_work").is_symlink():
+    if (lake.root / area).is_symlink():
         return out
     for kind in KINDS:
-        folder = lake.root / "_work" / kind
+        folder = lake.root / area / kind
         if folder.is_dir() and not folder.is_symlink():
             out += [
                 (kind, p.name)
@@ -342,39 +363,65 @@ def published_work(lake: Lake) -> list[tuple[str, str]]:
     return out
 
 
+def published_work(lake: Lake) -> list[tuple[str, str]]:
+    """``(kind, key)`` of every key folder under ``lake``'s ``_work/``."""
+    return _listed(lake, WORK)
+
+
+def shelves(lake: Lake) -> dict[tuple[str, str], list[str]]:
+    """``(kind, identity)`` of every shelf of finished units under ``lake``'s ``_units/``
+    that holds units, with the keys it names as its users (:func:`~pldmm.lake.work.shelf_users`)."""
+    return {
+        (kind, name): shelf_users(path)
+        for kind, name in _listed(lake, UNITS)
+        if holds_units(path := lake.root / UNITS / kind / name)
+    }
+
+
 def publish_work(src: Lake, dst: Lake, refs: Iterable[tuple[str, str]]) -> list[Copied]:
     """Copy the resumable state of the unfinished stages ``refs`` (``(kind, key)`` that
-    ``src`` does not hold but has work for) into the published lake ``dst``, replacing what an
-    earlier publish left of them; then remove the published work of every key whose artifact
-    ``dst`` now holds. ``src``'s writers may be running: only complete entries are copied."""
+    ``src`` does not hold) into the published lake ``dst``, replacing what an earlier publish
+    left of them: each key's checkpoints and units under ``_work``, and the shelves under
+    ``_units`` that name the key as a user (its stage's finished units that outlive a commit:
+    evaluate's episodes, PPO's runs). Then remove the published work and shelves that no
+    unfinished key of ``dst`` uses. ``src``'s writers may be running: only complete entries
+    are copied."""
     if not is_published(dst):
         raise LakeError(f"{dst.root} is not a published lake (open it with open_published)")
-    out = []
+    users: dict[tuple[str, str], list[str]] = {}
+    for (kind, name), keys in shelves(src).items():
+        for key in keys:
+            users.setdefault((kind, key), []).append(name)
+    out, copied = [], set()
     for kind, key in dict.fromkeys(refs):
-        if src.exists(kind, key) or dst.exists(kind, key) or not src.has_work(kind, key):
+        if src.exists(kind, key) or dst.exists(kind, key):
             continue
-        with dst.lease(kind, key):  # not src's: its writer may be running, and is only read
-            size = _put_work(
-                src.root / "_work" / kind / key,
-                dst,
-                kind,
-                key,
-                replace=True,
-                wanted=lambda k=kind, key=key: not src.exists(k, key),  # committed meanwhile
-            )
-        if size:
-            out.append(Copied(kind, key, "work", size))
+
+        def wanted(k: str = kind, key: str = key) -> bool:
+            return not src.exists(k, key)  # committed meanwhile
+
+        if src.has_work(kind, key):
+            out += _put_area(src, dst, WORK, kind, key, replace=True, wanted=wanted)
+        for name in users.get((kind, key), []):
+            if (kind, name) not in copied:
+                copied.add((kind, name))
+                out += _put_area(src, dst, UNITS, kind, name, replace=True, wanted=wanted)
     prune_work(dst)
     return out
 
 
 def prune_work(dst: Lake) -> None:
     """Remove the published work of every key whose artifact the published lake ``dst`` now
-    holds (stale: the stage finished and was published since)."""
+    holds (stale: the stage finished and was published since), and every published shelf
+    none of whose users is unfinished."""
     for kind, key in published_work(dst):
         if dst.exists(kind, key):
             with dst.lease(kind, key):
-                remove_tree(dst.root / "_work" / kind / key)
+                remove_tree(dst.root / WORK / kind / key)
+    for (kind, name), keys in shelves(dst).items():
+        if all(dst.exists(kind, key) for key in keys):
+            with dst.unit_lease(kind, name):
+                remove_tree(dst.root / UNITS / kind / name)
 
 
 def restore_work(
@@ -382,19 +429,30 @@ def restore_work(
 ) -> list[Copied]:
     """Copy the published resumable state of unfinished stages (all, or those of ``refs``)
     from ``src`` into the working lake ``dst``, where the next run of their stage resumes from
-    it. A key ``dst`` holds, or has work of its own for, is left as it is ("present")."""
+    it: each key's work, and the shelves of finished units its stage filled. A key ``dst``
+    holds, or has work of its own for (a shelf that holds units there), is left as it is
+    ("present")."""
     if is_published(dst):
         raise LakeError(f"{dst.root} is a published lake: restore into a working lake")
     wanted = None if refs is None else set(refs)
-    out = []
+
+    def pending(kind: str, key: str) -> bool:
+        return (wanted is None or (kind, key) in wanted) and not src.exists(kind, key)
+        # (work of a key published since is stale)
+
+    out: list[Copied] = []
     for kind, key in published_work(src):
-        if (wanted is not None and (kind, key) not in wanted) or src.exists(kind, key):
-            continue  # (work of a key published since is stale)
-        with dst.lease(kind, key):
-            if dst.exists(kind, key) or dst.has_work(kind, key):
-                out.append(Copied(kind, key, "present", 0))
-                continue
-            size = _put_work(src.root / "_work" / kind / key, dst, kind, key, replace=False)
-        if size:
-            out.append(Copied(kind, key, "work", size))
+        if not pending(kind, key):
+            continue
+        if dst.exists(kind, key) or dst.has_work(kind, key):
+            out.append(Copied(kind, key, "present", 0))
+        else:
+            out += _put_area(src, dst, WORK, kind, key, replace=False)
+    for (kind, name), keys in shelves(src).items():
+        if not any(pending(kind, key) and not dst.exists(kind, key) for key in keys):
+            continue
+        if holds_units(dst.root / UNITS / kind / name):
+            out.append(Copied(kind, name, "present", 0))
+        else:
+            out += _put_area(src, dst, UNITS, kind, name, replace=False)
     return out

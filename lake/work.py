@@ -38,15 +38,42 @@ from .durable import (
 )
 from .errors import LakeError
 from .limits import check_count, loads_json
-from .names import check_file_name, inside
+from .names import KEY, check_file_name, inside
 from .tensors import load_pt, save_pt
 
 UNIT_SEAL = "_unit.json"
+# a shelf's (``_units/<kind>/<identity>/``) file units ``_for/<key>``: the keys whose stages
+# filled it, so that an unfinished stage's shelved units travel with its published work
+USERS = "_for"
 
 
 def holds_work(folder: Path) -> bool:
     """Whether ``folder`` holds finished units or a checkpoint (temporary entries aside)."""
     return folder.is_dir() and any(not p.name.startswith(".") for p in folder.iterdir())
+
+
+def holds_units(folder: Path) -> bool:
+    """Whether the shelf ``folder`` holds finished units (its users' markers aside)."""
+    return folder.is_dir() and any(
+        not p.name.startswith(".") and p.name != USERS for p in folder.iterdir()
+    )
+
+
+def shelf_users(folder: Path) -> list[str]:
+    """The keys that the shelf ``folder`` names as its users (:meth:`WorkArea.add_user`):
+    sealed markers only; symlinks and other names are not followed or listed (the shelf may
+    come from a published lake, which is untrusted). The folder is only read."""
+    users = folder / USERS
+    if folder.is_symlink() or users.is_symlink() or not users.is_dir():
+        return []
+    return [
+        p.name
+        for p in sorted(users.iterdir())
+        if KEY.fullmatch(p.name)
+        and not p.is_symlink()
+        and not p.with_name(p.name + ".seal").is_symlink()
+        and WorkArea.ready_at(p)
+    ]
 
 
 class WorkArea:
@@ -114,14 +141,26 @@ class WorkArea:
     def ready_file_unit(self, name: str) -> Path | None:
         """The unit file ``name`` if it is there and matches its seal (else None)."""
         path = self.path / check_file_name(name)
+        return path if self.ready_at(path) else None
+
+    @staticmethod
+    def ready_at(path: Path) -> bool:
+        """Whether the unit file ``path`` is there and matches its seal."""
         seal = path.with_name(path.name + ".seal")
         if path.is_file() and seal.is_file():
             try:
-                if json.loads(seal.read_text()) == file_entry(path):
-                    return path
+                return bool(json.loads(seal.read_text()) == file_entry(path))
             except (OSError, ValueError):
                 pass
-        return None
+        return False
+
+    def add_user(self, key: str) -> None:
+        """Name the key ``key`` as a user of this shelf (a sealed marker ``_for/<key>``), so
+        that publishing ``key``'s unfinished stage carries the shelf along
+        (:func:`pldmm.lake.publish.publish_work`)."""
+        if not KEY.fullmatch(key):
+            raise LakeError(f"bad key {key!r}")
+        self.file_unit(f"{USERS}/{key}", lambda p: p.write_bytes(b""))
 
     def put_file_unit(self, name: str, write: Callable[[Path], object]) -> Path:
         """``write(tmp)`` into a unique temporary file, fsync, seal, rename to ``name``."""

@@ -275,4 +275,3 @@ def _make_env(lake=None, artifact=None, task=None, **kwargs) -> gym.Env:
     if lake is None or artifact is None:
         raise LakeError(f"{GYM_ID} needs lake=... and artifact=...")
     return personalized_env(lake, artifact, task, **kwargs)
-

@@ -234,6 +234,7 @@ def test_a_killed_ppo_stage_resumes_at_the_first_untrained_run(tmp_path, tiny_do
 
     from pldmm.engine.cache import plan
     from pldmm.engine.progress import Bar
+    from pldmm.lake.work import USERS
     from pldmm.stages import make_context, run_stage
 
     tiny_doc["tasks"] = {"test": [{"force": 7.0}, {"force": 13.0}]}
@@ -267,9 +268,11 @@ def test_a_killed_ppo_stage_resumes_at_the_first_untrained_run(tmp_path, tiny_do
         run_stage(make_context(fresh, spec, Killed(enabled=False)), "ppo")
     (work,) = (fresh.root / "_units" / k.kind).iterdir()  # the shelf of the trained runs
     assert sorted(p.name for p in work.iterdir() if not p.name.startswith(".")) == [
+        USERS,  # the key of the stage that filled it: `lake publish --work` carries the shelf
         "test-00",
         "test-00-run1",
     ]  # the two finished runs, sealed
+    assert sorted(p.name for p in (work / USERS).iterdir()) == [k.key, f"{k.key}.seal"]
     log: list[str] = []
 
     class Logged(Reporter):

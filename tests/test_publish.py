@@ -316,6 +316,59 @@ def test_damaged_or_symlinked_published_work_is_not_restored(interrupted, tiny_r
     assert resumed.first_update == 0
 
 
+def test_a_killed_evaluate_published_with_work_keeps_its_shelved_units_on_the_next_machine(
+    tiny_run, tiny_doc, tmp_path
+):
+    """Evaluate's finished units live on shelves (``_units/``), outside the key's ``_work``:
+    publishing the killed stage with --work carries the shelves that name its key, restore
+    brings them back, and the rerun on the next machine uses them (a marked unit shows in the
+    results) and redoes only the rest. A symlinked published shelf is not restored; once the
+    artifact is published, its shelves go."""
+    from conftest import StopAfter
+    from test_evaluate import _mark, _unit
+
+    from pldmm.engine.spec import spec_from_dict
+
+    lake, _, _ = tiny_run
+    tiny_doc["evaluate"]["ceiling"] = True  # two batches: PLDMM's, then the ceiling's
+    spec = spec_from_dict(tiny_doc)
+    first = Lake(tmp_path / "first")
+    for stage in ("behavior", "collect", "train", "adapt"):
+        k = plan(spec)[stage]
+        shutil.copytree(lake.get(k.kind, k.key).path, first.path(k.kind, k.key))
+    k = plan(spec)["evaluate"]
+    with pytest.raises(KeyboardInterrupt):  # killed after PLDMM's batch
+        run_stage(make_context(first, spec, StopAfter(after=1)), "evaluate")
+    _mark(_unit(first.root / "_units" / k.kind, "test-00/pldmm-mpc-r1.json"))
+    toml, results = _pipeline_file(tmp_path, tiny_doc), tmp_path / "results"
+    res = _cli("lake", "publish", str(toml), "--lake", str(first.root), "--to", str(results),
+               "--work")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "shelves of unfinished stages' finished units" in res.output
+    shelves = sorted(p for p in (results / "_units" / k.kind).iterdir())  # errors, episodes
+    assert shelves and all((p / "_for" / k.key).is_file() for p in shelves)
+    assert _unit(results / "_units" / k.kind, "test-00/pldmm-mpc-r1.json").is_file()
+    shutil.rmtree(first.root)  # the machine that ran it is gone
+    outside = tmp_path / "outside" / ("cd" * 12)  # a shelf that lies outside the lake
+    shutil.copytree(shelves[0], outside)
+    (results / "_units" / k.kind / outside.name).symlink_to(outside, target_is_directory=True)
+    res = _cli("lake", "restore", "--from", str(results), "--lake", str(tmp_path / "second"))
+    assert res.exit_code == 0, res.output
+    second = Lake(tmp_path / "second")
+    restored = sorted(p.name for p in (second.root / "_units" / k.kind).iterdir())
+    assert restored == [p.name for p in shelves]
+    run_stage(make_context(second, spec, StopAfter(after=None)), "evaluate")
+    done = second.get(k.kind, k.key)
+    rows = json.loads(done.file("results.json").read_text())
+    assert rows[0]["mpc_returns"][1] == [123.0, 123.0]  # the published unit, not redone
+    assert done.manifest["timing"]["partial"] is True
+    (results / "_units" / k.kind / outside.name).unlink()
+    res = _cli("lake", "publish", str(toml), "--lake", str(second.root), "--to", str(results))
+    assert res.exit_code == 0, res.output
+    assert Lake(results).exists(k.kind, k.key)
+    assert not [p for p in (results / "_units" / k.kind).iterdir()]
+
+
 def test_error_files_left_out_are_read_from_the_readings_in_the_published_note(source, tmp_path):
     """Per-step error files over the size rule (HalfCheetah's are ~13 MB a task and model)
     stay out of a published lake; the report and `pldmm metrics` read the §5.3 readings that
@@ -356,6 +409,10 @@ def test_git_keeps_the_published_work_of_results():
     assert not ignored(f"results/_work/models/{key}/checkpoint.json")
     assert not ignored(f"results/_work/models/{key}/checkpoint.0123456789ab.pt")
     assert not ignored(f"results/evals/{key}/_manifest.json")
+    assert not ignored(f"results/_units/evals/{key}/test-00/pldmm-mpc-r0.json")
+    assert not ignored(f"results/_units/evals/{key}/_for/{key}.seal")
+    assert ignored(f"results/_units/_leases/evals/{key}.lock")
+    assert ignored(f"results/_units/evals/{key}/test-00/.tmp-x-1-abc")
     assert ignored(f"results/_work/models/{key}/.tmp-x-1-abc")
     assert ignored(f"results/_work/models/.tmp-{key}-1-abc/checkpoint.json")
 

@@ -30,7 +30,7 @@ from pldmm.lake.errors import LakeError, MissingArtifactError
 from pldmm.lake.store import Artifact, Lake
 from pldmm.lake.tensors import load_pt
 from pldmm.lake.transitions import read_task
-from pldmm.lake.work import WorkArea, holds_work
+from pldmm.lake.work import WorkArea, holds_units
 from pldmm_offline.adaptation import Personalized
 from pldmm_offline.data import DataError, Transitions
 from pldmm_offline.families import TaskFamily, get_family
@@ -118,7 +118,8 @@ def shelf(
     the manifest digests of the artifacts ``made_of`` (a rebuilt model is another shelf, even
     under its old key). So another key of the stage that shares those, a run that adds a
     method or grows its repeats, reuses the units; ``--force`` on the stage empties the
-    shelves it uses once and redoes them."""
+    shelves it uses once and redoes them. The shelf names the stage's key as a user, so
+    ``lake publish --work`` of the key unfinished publishes the shelf with it."""
     k = ctx.keys[stage]
     identity = {
         **{f: k.inputs[f] for f in ("stage_version", "schema_version", "libraries", "family")},
@@ -132,7 +133,8 @@ def shelf(
             remove_tree(area.path)
             area = ctx.lake.units(k.kind, name)
             ctx.renewed.add(name)
-        ctx.reused |= holds_work(area.path)
+        ctx.reused |= holds_units(area.path)
+        area.add_user(k.key)  # publishing this key unfinished carries the shelf along
         yield area
 
 
