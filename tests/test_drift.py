@@ -156,7 +156,6 @@ def test_online_latents_are_the_encoders_on_the_windows_own_transitions(tiny_doc
     assert controller.latents.shape[0] == 2
 
 
-
 def test_the_drift_stage_runs_every_method_on_the_same_episodes_deterministically(
     tiny_doc, tmp_path
 ):

@@ -445,6 +445,21 @@ def test_a_lean_publish_leaves_out_what_was_read_and_the_restored_sweep_makes_no
     doc = json.loads(_cli(*cmd).stdout)
     assert doc["units"]["done"] == 0 and doc["units"]["not_needed"] == 3  # behavior, data, model
     assert all(c["state"] == "done" for c in doc["cells"])
+    # `pldmm run` of the cell's pipeline follows the same rule: nothing is remade ...
+    toml = _pipeline_file(tmp_path, tiny_doc)
+    cmd = ["run", str(toml), "--lake", str(tmp_path / "second"), "--json", "-q"]
+    ran = _cli(*cmd)
+    assert ran.exit_code == 0, ran.output
+    stages = json.loads(ran.stdout)["stages"]
+    assert {s for s, o in stages.items() if o.get("not_needed")} == {"behavior", "collect", "train"}
+    assert all(o["cached"] for s, o in stages.items() if not o.get("not_needed"))
+    # ... until a stage that reads the model is redone: then the model is remade first
+    ran = _cli(*cmd, "--force", "evaluate")
+    assert ran.exit_code == 0, ran.output
+    stages = json.loads(ran.stdout)["stages"]
+    assert not any(o.get("not_needed") for o in stages.values())
+    assert not stages["train"]["cached"] and not stages["evaluate"]["cached"]
+    assert stages["adapt"]["cached"]
 
 
 def test_a_sweep_restored_from_a_partial_publish_remakes_nothing_with_published(tmp_path, tiny_doc):

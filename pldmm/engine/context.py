@@ -144,6 +144,9 @@ class StageOutcome:
     key: str
     cached: bool
     seconds: float
+    # False: missing, but every stage that reads it is cached, so it did not run
+    # (pldmm.engine.runner.run_pipeline; a lake restored from a lean published one)
+    needed: bool = True
 
 
 def task_ids(tasks: TaskSet) -> list[tuple[str, str, dict]]:

@@ -9,6 +9,7 @@ from pldmm.engine.cache import OMRL_CODES, StageKey
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.progress import Reporter
 from pldmm.engine.spec import PipelineSpec
+from pldmm.engine.sweep import NOT_NEEDED, Unit, unit_status
 from pldmm.lake.store import Lake
 from pldmm.stages import StageOutcome, check_stage, make_context, run_stage
 
@@ -22,7 +23,12 @@ class RunResult:
         """The ``pldmm run --json`` document."""
         return {
             "stages": {
-                s.stage: {"key": s.key, "cached": s.cached, "seconds": round(s.seconds, 3)}
+                s.stage: {
+                    "key": s.key,
+                    "cached": s.cached,
+                    "seconds": round(s.seconds, 3),
+                    **({} if s.needed else {"not_needed": True}),
+                }
                 for s in self.stages.values()
             },
             "results": [
@@ -52,6 +58,22 @@ class RunResult:
                 for r in self.results
             ],
         }
+
+
+def needed_stages(lake: Lake, keys: dict[str, StageKey], forced: set[str]) -> set[str]:
+    """The stages of ``keys`` (upstream first) that run: all but those missing from ``lake``
+    whose every reader is cached or itself not needed (:func:`pldmm.engine.sweep.unit_status`,
+    the rule ``sweep run`` follows). So a lake restored from a lean published one, which
+    holds a pipeline's evaluate but not the model it read (its weights were left out), runs
+    no training to remake it. A ``forced`` stage runs, and with it what it reads."""
+    units = {
+        k.key: Unit(stage, k.key, k.kind, 0, tuple(k.inputs["upstream"].values()))
+        for stage, k in keys.items()
+    }
+    redo = {keys[s].key for s in forced if s in keys}
+    cached = {k.key for k in keys.values() if k.key not in redo and lake.exists(k.kind, k.key)}
+    status = unit_status(units, cached, wanted=redo)
+    return {stage for stage, k in keys.items() if status[k.key] != NOT_NEEDED}
 
 
 def upstream_closure(keys: dict[str, StageKey], stage: str) -> list[str]:
@@ -88,10 +110,15 @@ def run_pipeline(
                 f"(its stages: {', '.join(ctx.keys)})"
             )
     stages = list(ctx.keys) if until is None else upstream_closure(ctx.keys, until)
+    needed = needed_stages(lake, {s: ctx.keys[s] for s in stages}, forced)
     outcomes = {}
     for stage in stages:  # upstream first
-        outcomes[stage] = run_stage(ctx, stage, force=stage in forced)
-        o = outcomes[stage]
+        key = ctx.keys[stage].key
+        if stage not in needed:
+            outcomes[stage] = StageOutcome(stage, key, False, 0.0, needed=False)
+            ctx.reporter.log(f"[{stage}] not needed: every stage that reads it is cached ({key})")
+            continue
+        outcomes[stage] = o = run_stage(ctx, stage, force=stage in forced)
         ctx.reporter.log(
             f"[{stage}] {'cached' if o.cached else f'done in {o.seconds:.1f}s'} ({o.key})"
         )

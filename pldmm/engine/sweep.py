@@ -265,12 +265,16 @@ FINISHED = ("done", "cached", NOT_NEEDED, PUBLISHED)
 
 
 def unit_status(
-    units: dict[str, Unit], cached: AbstractSet[str], held: AbstractSet[str] = frozenset()
+    units: dict[str, Unit],
+    cached: AbstractSet[str],
+    held: AbstractSet[str] = frozenset(),
+    wanted: AbstractSet[str] = frozenset(),
 ) -> dict[str, str]:
     """Each unit's status before anything runs: ``cached`` (in the working lake), else
     ``pending`` (to be made) when a unit to be made lies downstream of it (a stage may read
     any artifact upstream of its inputs), or when it is a product
-    (nothing reads it: an evaluate, a policy stage) that no lake holds; else ``published``
+    (nothing reads it: an evaluate, a policy stage) that no lake holds, or when it is
+    ``wanted`` (to be made whatever reads it: a stage redone with ``--force``); else ``published``
     (``held``: a published lake has it, its payload perhaps left out, and nothing left to
     make reads it), else ``not needed`` (every unit that reads it is finished).
 
@@ -291,7 +295,7 @@ def unit_status(
         read[key] = any(status[d] == "pending" or read[d] for d in below)
         if key in cached:
             status[key] = "cached"
-        elif read[key]:
+        elif read[key] or key in wanted:
             status[key] = "pending"
         elif key in held:
             status[key] = PUBLISHED
