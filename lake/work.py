@@ -42,6 +42,7 @@ from .names import KEY, check_file_name, inside
 from .tensors import load_pt, save_pt
 
 UNIT_SEAL = "_unit.json"
+SEAL_BYTES = 4096  # a file unit's seal ({"bytes", "sha256"}) is far smaller
 # a shelf's (``_units/<kind>/<identity>/``) file units ``_for/<key>``: the keys whose stages
 # filled it, so that an unfinished stage's shelved units travel with its published work
 USERS = "_for"
@@ -148,7 +149,9 @@ class WorkArea:
         """Whether the unit file ``path`` is there and matches its seal."""
         seal = path.with_name(path.name + ".seal")
         if path.is_file() and seal.is_file():
-            try:
+            try:  # a seal is ~100 bytes: a bigger one (an untrusted lake's) is not read
+                if seal.stat().st_size > SEAL_BYTES:
+                    return False
                 return bool(json.loads(seal.read_text()) == file_entry(path))
             except (OSError, ValueError):
                 pass

@@ -116,13 +116,14 @@ def test_a_published_lake_runs_no_stage_and_restore_resumes_in_a_working_lake(
     restored = {(a.kind, a.key) for a in work.list()}
     complete = {(a.kind, a.key) for a in dst.list() if not not_published(a.manifest)}
     assert restored == complete and restored
-    # the rerun remakes only what was not published in full, and keys and numbers agree
+    # the rerun finds every stage cached but those not published in full, which it does not
+    # remake: every stage that reads them is cached (not needed), and the results agree
     result = run_pipeline(spec, work, reporter=Reporter(enabled=False))
     keys = plan(spec)
-    for stage, k in keys.items():
-        assert work.exists(k.kind, k.key), stage
-    redone = {s for s, o in result.stages.items() if not o.cached}
-    assert redone == {s for s, k in keys.items() if (k.kind, k.key) not in restored}
+    missing = {s for s, k in keys.items() if (k.kind, k.key) not in restored}
+    assert missing and {s for s, o in result.stages.items() if not o.needed} == missing
+    assert all(o.cached for s, o in result.stages.items() if s not in missing)
+    assert result.results == run_pipeline(spec, src, reporter=Reporter(enabled=False)).results
     assert work.verify() == []
 
 
