@@ -276,8 +276,9 @@ def run_cmd(
             reporter.log(f"[{finished}/{total}] {unit.stage} {event}{detail} ({cell})")
         the_lake.write_record(record, _state_doc(sweep, state, finished=False))
 
-    try:
-        state = run_sweep(sweep, the_lake, uri, ex, on_event, _published(published))
+    try:  # the record's lease says to `sweep status` that this driver is alive
+        with the_lake.record_writer(record):
+            state = run_sweep(sweep, the_lake, uri, ex, on_event, _published(published))
     finally:
         ex.close()
     doc = _state_doc(sweep, state, finished=True)
@@ -319,16 +320,23 @@ def status_cmd(
     as_json: JsonOpt = False,
 ) -> None:
     """Cells done / running / failed / pending: the lake's artifacts, and the last driver's
-    record for what is running and why a cell failed."""
+    record for what is running and why a cell failed. A cell the record says is running is
+    pending when no live driver holds the record (its run was killed)."""
     sweep = load_sweep(sweep_file)
     the_lake = open_lake(lake)
     state = lake_state(sweep, the_lake, _published(published))
-    last = the_lake.read_record(_record_name(sweep)) or {}
+    name = _record_name(sweep)
+    last = the_lake.read_record(name) or {}
+    alive = the_lake.record_alive(name)
     recorded = {c["cell"]: c for c in last.get("cells", []) if isinstance(c, dict)}
     cells = state.cell_status(sweep)
     for c in cells:
         r = recorded.get(c["cell"], {})
-        if c["state"] != "done" and r.get("state") in ("running", "failed"):
+        if c["state"] == "done" or r.get("state") not in ("running", "failed"):
+            continue
+        if r["state"] == "running" and not alive:
+            c["reason"] = "its run stopped before it finished (no live driver): run it again"
+        else:
             c["state"], c["reason"] = r["state"], r.get("reason")
     doc = {
         "sweep": sweep.name,
@@ -336,7 +344,9 @@ def status_cmd(
         "counts": {
             s: sum(c["state"] == s for c in cells) for s in ("done", "running", "failed", "pending")
         },
-        "last_run": {k: last.get(k) for k in ("updated", "finished")} if last else None,
+        "last_run": (
+            {**{k: last.get(k) for k in ("updated", "finished")}, "alive": alive} if last else None
+        ),
     }
     if as_json:
         print_json(doc)

@@ -195,6 +195,7 @@ class Lake:
         self.root = Path(root)
         self.leases: _Leases = LocalLeases(self.root)
         self._unit_leases = LocalLeases(self.root / "_units")  # units stay on this machine
+        self._record_leases = LocalLeases(self.root / "_records")  # as the records do
         self._verified: dict[tuple[str, str], tuple] = {}
         self.published = False  # a published lake (pldmm.lake.publish): payloads may be left out
         marker = self.root / MARKER
@@ -484,6 +485,20 @@ class Lake:
         folder.mkdir(exist_ok=True)
         path = folder / f"{self._record_name(name)}.json"
         write_bytes(path, (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
+
+    @contextlib.contextmanager
+    def record_writer(self, name: str) -> Iterator[bool]:
+        """Context manager: hold the lease of the record ``name`` while its writer runs (a
+        sweep's driver), if no other writer holds it (yields whether this one does); a reader
+        asks :meth:`record_alive` whether the state a record reports is still being made."""
+        with self._record_leases.try_hold("records", self._record_name(name)) as held:
+            yield held
+
+    def record_alive(self, name: str) -> bool:
+        """Whether a live writer (on this machine) holds the record ``name``
+        (:meth:`record_writer`): a record that says a unit is running but has no live writer
+        is what a killed driver left."""
+        return self._record_leases.is_held("records", self._record_name(name))
 
     def read_record(self, name: str) -> dict | None:
         path = self.root / "_records" / f"{self._record_name(name)}.json"

@@ -212,6 +212,45 @@ def test_killed_driver_rerun_does_only_the_missing_work(tmp_path, tiny_doc):
     assert json.loads(status.stdout)["counts"]["done"] == 1
 
 
+def test_a_driver_killed_alone_takes_its_workers_with_it_and_status_says_so(tmp_path, tiny_doc):
+    """SIGKILL on the driver process only (not its group): its worker stops within seconds
+    instead of training on, unseen, for the rest of its unit (it holds no lease after), and
+    `sweep status` no longer reports the cell running (the record has no live driver)."""
+    path = write_sweep(
+        tmp_path,
+        tiny_doc,
+        "[axes]\nseed = [0]\n",
+        extra="[base]\ntrain = {steps = 100000, batch_size = 32, checkpoint_every = 10}\n",
+    )
+    lake_dir = tmp_path / "lake"
+    train = load_sweep(path).cells[0].keys["train"]
+    proc = subprocess.Popen(
+        [*PLDMM, "sweep", "run", str(path), "--lake", str(lake_dir), "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    status = ["sweep", "status", str(path), "--lake", str(lake_dir), "--json"]
+    try:
+        work = lake_dir / "_work" / "models" / train.key
+        _wait_for(lambda: work.is_dir() and any(work.iterdir()))  # training, checkpointed
+        workers = [
+            c for c in _children(proc.pid) if "spawn" in Path(f"/proc/{c}/cmdline").read_text()
+        ]
+        assert workers, "no worker process found"
+        doc = json.loads(runner.invoke(app, status).stdout)
+        assert doc["counts"]["running"] == 1 and doc["last_run"]["alive"] is True
+    finally:
+        proc.kill()  # the driver alone
+        proc.wait()
+    _wait_for(lambda: not any(Path(f"/proc/{w}").exists() for w in workers), timeout=30)
+    lake = open_lake(lake_dir)
+    assert not lake.leases.is_held("models", train.key) and not lake.exists("models", train.key)
+    doc = json.loads(runner.invoke(app, status).stdout)
+    assert doc["counts"] == {"done": 0, "running": 0, "failed": 0, "pending": 1}
+    assert doc["last_run"]["alive"] is False
+    assert "no live driver" in doc["cells"][0]["reason"]
+
+
 def test_plan_and_status_before_running(tmp_path, tiny_doc):
     path = write_sweep(tmp_path, tiny_doc, GRID)
     res = runner.invoke(app, ["sweep", "plan", str(path), "--lake", str(tmp_path / "l"), "--json"])

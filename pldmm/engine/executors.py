@@ -86,9 +86,33 @@ def threads_per_worker(jobs: int, cores: int | None = None) -> int:
     return min(threads, cap) if cap > 0 else threads
 
 
-def _init_worker(threads: int) -> None:
+PARENT_POLL_S = 1.0  # how often a local worker checks that its driver is alive
+
+
+def _init_worker(threads: int, parent: int) -> None:
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ["MKL_NUM_THREADS"] = str(threads)
+    _exit_with(parent)
+
+
+def _exit_with(parent: int) -> None:
+    """End this worker process as soon as the driver ``parent`` that spawned it is gone.
+
+    A driver killed outright (SIGKILL, a batch job's kill of one process) cannot shut its
+    pool down, and a spawned worker would go on with its unit for hours, holding the key's
+    lease, unseen by ``sweep status`` and beside the next driver. So a thread watches the
+    parent (its pid no longer this process's parent: reparented) and exits at once, as a
+    kill would: the unit's stage resumes from its checkpoint or units on the next run, and
+    the OS drops its leases (flocks). Polling rather than Linux's parent-death signal, so it
+    holds on every platform the pool runs on."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="pldmm-driver-watch", daemon=True).start()
 
 
 class LocalExecutor:
@@ -109,7 +133,7 @@ class LocalExecutor:
             self.slots,
             mp_context=self._mp.get_context("spawn"),
             initializer=_init_worker,
-            initargs=(self.threads,),
+            initargs=(self.threads, os.getpid()),
         )
 
     def submit(self, task: UnitTask):
