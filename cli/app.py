@@ -111,7 +111,9 @@ def run(
         ),
     ] = None,
 ) -> None:
-    """Run every stage of PIPELINE in order, reusing cached artifacts."""
+    """Run every stage of PIPELINE in order, reusing cached artifacts. A missing stage whose
+    every reader is cached does not run (not needed: a lake restored from a lean published
+    one); `pldmm STAGE PIPELINE` makes it."""
     spec = load_spec(pipeline, set_ or [])
     if tensorboard is not None:
         spec = dataclasses.replace(spec, tensorboard=str(tensorboard))

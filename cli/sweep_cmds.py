@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import socket
 import time
 from pathlib import Path
 from typing import Annotated, cast
@@ -221,6 +223,7 @@ def _state_doc(sweep: Sweep, state: SweepState, finished: bool) -> dict:
         "sweep": sweep.name,
         "updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "finished": finished,
+        "driver": {"host": socket.gethostname(), "pid": os.getpid()},  # whose lease says alive
         "cells": cells,
         "units": {
             s.replace(" ", "_"): sum(v == s for v in state.status.values())
@@ -327,14 +330,17 @@ def status_cmd(
     state = lake_state(sweep, the_lake, _published(published))
     name = _record_name(sweep)
     last = the_lake.read_record(name) or {}
-    alive = the_lake.record_alive(name)
+    driver = last.get("driver")
+    driver = driver if isinstance(driver, dict) else {}
+    # its lease is an flock on the driver's machine: from another, whether it lives is unknown
+    alive = the_lake.record_alive(name) if driver.get("host") == socket.gethostname() else None
     recorded = {c["cell"]: c for c in last.get("cells", []) if isinstance(c, dict)}
     cells = state.cell_status(sweep)
     for c in cells:
         r = recorded.get(c["cell"], {})
         if c["state"] == "done" or r.get("state") not in ("running", "failed"):
             continue
-        if r["state"] == "running" and not alive:
+        if r["state"] == "running" and alive is False:
             c["reason"] = "its run stopped before it finished (no live driver): run it again"
         else:
             c["state"], c["reason"] = r["state"], r.get("reason")
@@ -370,7 +376,6 @@ def bench_sweep(
 ) -> None:
     """Wall time of a whole sweep from an empty lake at each worker count, one after another
     in this run (the speed-up is their ratio), beside `sweep plan`'s estimate for it."""
-    import os
     import tempfile
 
     sweep = load_sweep(sweep_file)

@@ -46,6 +46,7 @@ import shutil
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 from .durable import (
@@ -62,7 +63,7 @@ from .errors import LakeError, MissingArtifactError
 from .names import KEY, inside
 from .store import KINDS, MANIFEST, MARKER, SCHEMA_VERSION, Artifact, Lake
 from .store import not_published as left_out
-from .work import copy_complete, holds_units, holds_work, shelf_users
+from .work import copy_complete, entry_bytes, holds_units, holds_work, is_marker, shelf_users
 
 ALWAYS = ("*.json", "latents.pt")  # what the report reads (errors/*.npz: see PublishRule)
 MAX_FILE_BYTES = 2 * 1024 * 1024
@@ -297,24 +298,32 @@ def _area_folder(lake: Lake, area: str, kind: str) -> Path:
     return lake.root / area / kind
 
 
-def _put_complete(src: Path, folder: Path, name: str, replace: bool, wanted=lambda: True) -> int:
-    """Copy the complete entries of the work folder ``src`` into ``folder/name`` (a key's
-    ``_work`` folder or a shelf) through a temporary folder and one rename (the previous
-    state, if ``replace``, goes to the trash first); 0 when nothing complete was there, or
-    ``wanted()`` says no after the copy (and nothing is written). A folder holding nothing
-    counts as absent."""
+def _put_complete(
+    src: Path,
+    folder: Path,
+    name: str,
+    replace: bool,
+    wanted=lambda: True,
+    keep: Callable[[Path, str, str], bool] | None = None,
+    holds: Callable[[Path], bool] = holds_work,
+) -> int:
+    """Copy the complete entries of the work folder ``src`` (those ``keep`` keeps, all by
+    default) into ``folder/name`` (a key's ``_work`` folder or a shelf) through a temporary
+    folder and one rename (the previous state, if ``replace``, goes to the trash first); 0
+    when the copy ``holds`` nothing, or ``wanted()`` says no after it (and nothing is
+    written). A folder that ``holds`` nothing counts as absent."""
     folder.mkdir(parents=True, exist_ok=True)
     final, tmp = folder / name, folder / unique_name(TMP, name)
     tmp.mkdir()
     try:
-        size = copy_complete(src, tmp)
-        if size == 0 or not wanted():
+        size = copy_complete(src, tmp, keep)
+        if size == 0 or not holds(tmp) or not wanted():
             remove_tree(tmp)
             return 0
         fsync_tree(tmp)
         if final.is_symlink():  # not a key's folder: never followed
             final.unlink()
-        elif final.exists() and not holds_work(final):  # an empty one holds nothing to keep
+        elif final.exists() and not holds(final):  # an empty one holds nothing to keep
             remove_tree(final)
         if final.exists():
             if not replace:
@@ -334,16 +343,48 @@ def _put_complete(src: Path, folder: Path, name: str, replace: bool, wanted=lamb
 
 
 def _put_area(
-    src: Lake, dst: Lake, area: str, kind: str, name: str, replace: bool, wanted=lambda: True
+    src: Lake,
+    dst: Lake,
+    area: str,
+    kind: str,
+    name: str,
+    replace: bool,
+    wanted=lambda: True,
+    keep: Callable[[Path, str, str], bool] | None = None,
 ) -> list[Copied]:
     """:func:`_put_complete` of ``src``'s ``<area>/<kind>/<name>`` into ``dst``'s, under
-    ``dst``'s lease of it (not ``src``'s: its writer may be running, and is only read); the
-    entry of what was copied, if anything."""
-    lease = dst.lease if area == WORK else dst.unit_lease
-    with lease(kind, name):
-        folder = _area_folder(dst, area, kind)
-        size = _put_complete(src.root / area / kind / name, folder, name, replace, wanted)
-    return [Copied(kind, name, "work" if area == WORK else "units", size)] if size else []
+    ``dst``'s lease of it (not ``src``'s: its writer may be running, and is only read), so
+    ``wanted`` is asked under that lease; the entry of what was copied, if anything."""
+    work = area == WORK
+    with (dst.lease if work else dst.unit_lease)(kind, name):
+        size = _put_complete(
+            src.root / area / kind / name,
+            _area_folder(dst, area, kind),
+            name,
+            replace,
+            wanted,
+            keep,
+            holds_work if work else holds_units,
+        )
+    return [Copied(kind, name, "work" if work else "units", size)] if size else []
+
+
+def _absent(lake: Lake, kind: str, key: str) -> bool:
+    return not lake.exists(kind, key)
+
+
+def _shelf_entries(users: set[str], max_bytes: int) -> Callable[[Path, str, str], bool]:
+    """What of a shelf a publish copies: the markers of the ``users`` being published
+    unfinished (so the published shelf goes once they are published, not when every key
+    that ever shared it is), and the units up to ``max_bytes`` (the size rule of the
+    artifacts: HalfCheetah's per-step error files are left out, and redone on resume)."""
+
+    def keep(root: Path, name: str, kind: str) -> bool:
+        if is_marker(name):
+            return name.split("/", 1)[1] in users
+        return entry_bytes(root, name, kind) <= max_bytes
+
+    return keep
 
 
 def _listed(lake: Lake, area: str) -> list[tuple[str, str]]:
@@ -378,34 +419,41 @@ def shelves(lake: Lake) -> dict[tuple[str, str], list[str]]:
     }
 
 
-def publish_work(src: Lake, dst: Lake, refs: Iterable[tuple[str, str]]) -> list[Copied]:
+def publish_work(
+    src: Lake, dst: Lake, refs: Iterable[tuple[str, str]], max_unit_bytes: int = MAX_FILE_BYTES
+) -> list[Copied]:
     """Copy the resumable state of the unfinished stages ``refs`` (``(kind, key)`` that
     ``src`` does not hold) into the published lake ``dst``, replacing what an earlier publish
     left of them: each key's checkpoints and units under ``_work``, and the shelves under
     ``_units`` that name the key as a user (its stage's finished units that outlive a commit:
-    evaluate's episodes, PPO's runs). Then remove the published work and shelves that no
+    evaluate's episodes, PPO's runs; units over ``max_unit_bytes`` stay out, as the size rule
+    leaves an artifact's bulky files out). Then remove the published work and shelves that no
     unfinished key of ``dst`` uses. ``src``'s writers may be running: only complete entries
     are copied."""
     if not is_published(dst):
         raise LakeError(f"{dst.root} is not a published lake (open it with open_published)")
-    users: dict[tuple[str, str], list[str]] = {}
+    pending = [
+        (kind, key)
+        for kind, key in dict.fromkeys(refs)
+        if not (src.exists(kind, key) or dst.exists(kind, key))
+    ]
+    users: dict[tuple[str, str], list[str]] = {}  # (kind, key) -> the shelves it filled
     for (kind, name), keys in shelves(src).items():
         for key in keys:
             users.setdefault((kind, key), []).append(name)
-    out, copied = [], set()
-    for kind, key in dict.fromkeys(refs):
-        if src.exists(kind, key) or dst.exists(kind, key):
-            continue
-
-        def wanted(k: str = kind, key: str = key) -> bool:
-            return not src.exists(k, key)  # committed meanwhile
-
+    out: list[Copied] = []
+    copied: set[tuple[str, str]] = set()
+    for kind, key in pending:
+        wanted = partial(_absent, src, kind, key)  # asked after the copy: committed meanwhile?
         if src.has_work(kind, key):
             out += _put_area(src, dst, WORK, kind, key, replace=True, wanted=wanted)
+        mine = {k for c, k in pending if c == kind}
         for name in users.get((kind, key), []):
             if (kind, name) not in copied:
-                copied.add((kind, name))
-                out += _put_area(src, dst, UNITS, kind, name, replace=True, wanted=wanted)
+                keep = _shelf_entries(mine, max_unit_bytes)
+                got = _put_area(src, dst, UNITS, kind, name, True, wanted, keep)
+                copied |= {(kind, name)} if got else set()
+                out += got
     prune_work(dst)
     return out
 
@@ -413,15 +461,16 @@ def publish_work(src: Lake, dst: Lake, refs: Iterable[tuple[str, str]]) -> list[
 def prune_work(dst: Lake) -> None:
     """Remove the published work of every key whose artifact the published lake ``dst`` now
     holds (stale: the stage finished and was published since), and every published shelf
-    none of whose users is unfinished."""
+    that holds no unit or none of whose users is unfinished."""
     for kind, key in published_work(dst):
         if dst.exists(kind, key):
             with dst.lease(kind, key):
                 remove_tree(dst.root / WORK / kind / key)
-    for (kind, name), keys in shelves(dst).items():
-        if all(dst.exists(kind, key) for key in keys):
+    for kind, name in _listed(dst, UNITS):
+        shelf = dst.root / UNITS / kind / name
+        if not holds_units(shelf) or all(dst.exists(kind, k) for k in shelf_users(shelf)):
             with dst.unit_lease(kind, name):
-                remove_tree(dst.root / UNITS / kind / name)
+                remove_tree(shelf)
 
 
 def restore_work(
@@ -446,8 +495,8 @@ def restore_work(
             continue
         if dst.exists(kind, key) or dst.has_work(kind, key):
             out.append(Copied(kind, key, "present", 0))
-        else:
-            out += _put_area(src, dst, WORK, kind, key, replace=False)
+        else:  # asked again under the lease: a run there may commit the key meanwhile
+            out += _put_area(src, dst, WORK, kind, key, False, partial(_absent, dst, kind, key))
     for (kind, name), keys in shelves(src).items():
         if not any(pending(kind, key) and not dst.exists(kind, key) for key in keys):
             continue

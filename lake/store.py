@@ -183,6 +183,9 @@ class ArtifactWriter:
         return p
 
 
+_RECORD_TRIES = 20  # Lake.record_writer's attempts, 50 ms apart
+
+
 class Lake:
     """A local lake rooted at ``root``.
 
@@ -491,13 +494,19 @@ class Lake:
         """Context manager: hold the lease of the record ``name`` while its writer runs (a
         sweep's driver), if no other writer holds it (yields whether this one does); a reader
         asks :meth:`record_alive` whether the state a record reports is still being made."""
-        with self._record_leases.try_hold("records", self._record_name(name)) as held:
-            yield held
+        leases, record = self._record_leases, self._record_name(name)
+        for attempt in range(_RECORD_TRIES):  # a reader's probe holds the lock for an instant
+            with leases.try_hold("records", record) as held:
+                if held or attempt == _RECORD_TRIES - 1:
+                    yield held
+                    return
+            time.sleep(0.05)
 
     def record_alive(self, name: str) -> bool:
-        """Whether a live writer (on this machine) holds the record ``name``
+        """Whether a live writer on this machine holds the record ``name``
         (:meth:`record_writer`): a record that says a unit is running but has no live writer
-        is what a killed driver left."""
+        is what a killed driver left. Only this machine's writers are seen (a remote lake's
+        record may come from a driver elsewhere: the caller checks the host it names)."""
         return self._record_leases.is_held("records", self._record_name(name))
 
     def read_record(self, name: str) -> dict | None:

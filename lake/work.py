@@ -54,10 +54,27 @@ def holds_work(folder: Path) -> bool:
 
 
 def holds_units(folder: Path) -> bool:
-    """Whether the shelf ``folder`` holds finished units (its users' markers aside)."""
-    return folder.is_dir() and any(
-        not p.name.startswith(".") and p.name != USERS for p in folder.iterdir()
-    )
+    """Whether the shelf ``folder`` holds a finished unit: a sealed entry other than its
+    users' markers (an empty task folder, a temporary entry or a marker alone is none)."""
+    return any(not is_marker(name) for name, _ in _complete_entries(folder))
+
+
+def entry_bytes(root: Path, name: str, kind: str) -> int:
+    """The bytes of the complete entry ``name`` of the work folder ``root`` (kind as
+    :func:`copy_complete` names it): a file unit's file, a unit's files, a checkpoint's
+    file; symlinks are not followed (they are never copied either)."""
+    if kind == "unit":
+        folder = inside(root, name)
+        return sum(p.lstat().st_size for p in folder.rglob("*") if not p.is_dir())
+    if kind == "checkpoint":
+        pointer = loads_json((root / f"{name}.json").read_bytes(), name)
+        return int(pointer["bytes"]) if isinstance(pointer, dict) else 0
+    return (root / name).lstat().st_size
+
+
+def is_marker(name: str) -> bool:
+    """Whether the entry ``name`` of a shelf is a user's marker (``_for/<key>``)."""
+    return name.startswith(f"{USERS}/")
 
 
 def shelf_users(folder: Path) -> list[str]:
@@ -152,8 +169,11 @@ class WorkArea:
             try:  # a seal is ~100 bytes: a bigger one (an untrusted lake's) is not read
                 if seal.stat().st_size > SEAL_BYTES:
                     return False
-                return bool(json.loads(seal.read_text()) == file_entry(path))
-            except (OSError, ValueError):
+                entry = loads_json(seal.read_bytes(), seal.name)
+                if not isinstance(entry, dict) or entry.get("bytes") != path.stat().st_size:
+                    return False  # the size first: no file of the wrong size is hashed
+                return bool(entry == file_entry(path))
+            except (OSError, ValueError, LakeError):
                 pass
         return False
 
@@ -233,11 +253,16 @@ class WorkArea:
 
 
 # ----- copying complete entries (WorkArea.copy_complete) ------------------------------------
-def copy_complete(root: Path, dest: Path) -> int:
+def copy_complete(
+    root: Path, dest: Path, keep: Callable[[Path, str, str], bool] | None = None
+) -> int:
     """:meth:`WorkArea.copy_complete` of the work folder ``root``, which it neither makes nor
-    changes (it may be gone: then nothing is copied)."""
+    changes (it may be gone: then nothing is copied); with ``keep``, only the entries for
+    which ``keep(root, name, kind)`` is true (kind: "unit", "file" or "checkpoint")."""
     size = 0
     for rel, kind in _complete_entries(root):
+        if keep is not None and not keep(root, rel, kind):
+            continue
         try:
             size += _COPY[kind](root, rel, dest)
         except (OSError, ValueError, KeyError, TypeError, LakeError):

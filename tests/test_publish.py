@@ -329,6 +329,7 @@ def test_a_killed_evaluate_published_with_work_keeps_its_shelved_units_on_the_ne
     from test_evaluate import _mark, _unit
 
     from pldmm.engine.spec import spec_from_dict
+    from pldmm.lake.work import WorkArea, shelf_users
 
     lake, _, _ = tiny_run
     tiny_doc["evaluate"]["ceiling"] = True  # two batches: PLDMM's, then the ceiling's
@@ -341,18 +342,26 @@ def test_a_killed_evaluate_published_with_work_keeps_its_shelved_units_on_the_ne
     with pytest.raises(KeyboardInterrupt):  # killed after PLDMM's batch
         run_stage(make_context(first, spec, StopAfter(after=1)), "evaluate")
     _mark(_unit(first.root / "_units" / k.kind, "test-00/pldmm-mpc-r1.json"))
+    for shelf in (first.root / "_units" / k.kind).iterdir():  # shared with a run not published
+        WorkArea(shelf).add_user("ef" * 12)
     toml, results = _pipeline_file(tmp_path, tiny_doc), tmp_path / "results"
-    res = _cli("lake", "publish", str(toml), "--lake", str(first.root), "--to", str(results),
-               "--work")  # fmt: skip
+    publish = ["lake", "publish", str(toml), "--lake", str(first.root), "--work"]
+    res = _cli(*publish, "--to", str(tmp_path / "r0"), "--max-file-mb", "0")
+    assert res.exit_code == 0 and "shelves" not in res.output  # the size rule holds for units
+    assert not list((tmp_path / "r0" / "_units" / k.kind).glob("[!.]*"))
+    res = _cli(*publish, "--to", str(results))
     assert res.exit_code == 0, res.output
     assert "shelves of unfinished stages' finished units" in res.output
     shelves = sorted(p for p in (results / "_units" / k.kind).iterdir())  # errors, episodes
-    assert shelves and all((p / "_for" / k.key).is_file() for p in shelves)
+    assert shelves and all(shelf_users(p) == [k.key] for p in shelves)  # not the other run's
     assert _unit(results / "_units" / k.kind, "test-00/pldmm-mpc-r1.json").is_file()
     shutil.rmtree(first.root)  # the machine that ran it is gone
     outside = tmp_path / "outside" / ("cd" * 12)  # a shelf that lies outside the lake
     shutil.copytree(shelves[0], outside)
     (results / "_units" / k.kind / outside.name).symlink_to(outside, target_is_directory=True)
+    deep = results / "_units" / k.kind / ("ab" * 12)  # a shelf whose user's seal is a bomb
+    shutil.copytree(shelves[0], deep)
+    (deep / "_for" / f"{k.key}.seal").write_text("[" * 2000 + "]" * 2000)
     res = _cli("lake", "restore", "--from", str(results), "--lake", str(tmp_path / "second"))
     assert res.exit_code == 0, res.output
     second = Lake(tmp_path / "second")
@@ -365,6 +374,7 @@ def test_a_killed_evaluate_published_with_work_keeps_its_shelved_units_on_the_ne
     assert done.manifest["timing"]["partial"] is True
     (results / "_units" / k.kind / outside.name).unlink()
     res = _cli("lake", "publish", str(toml), "--lake", str(second.root), "--to", str(results))
+    # (the bomb's shelf names no readable user: pruned as a stray)
     assert res.exit_code == 0, res.output
     assert Lake(results).exists(k.kind, k.key)
     assert not [p for p in (results / "_units" / k.kind).iterdir()]

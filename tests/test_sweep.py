@@ -135,6 +135,14 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, exited but not reaped yet, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def _wait_for(predicate, timeout: float = 120.0) -> None:
     t0 = time.monotonic()
     while not predicate():
@@ -242,7 +250,7 @@ def test_a_driver_killed_alone_takes_its_workers_with_it_and_status_says_so(tmp_
     finally:
         proc.kill()  # the driver alone
         proc.wait()
-    _wait_for(lambda: not any(Path(f"/proc/{w}").exists() for w in workers), timeout=30)
+    _wait_for(lambda: not any(_alive(w) for w in workers), timeout=30)
     lake = open_lake(lake_dir)
     assert not lake.leases.is_held("models", train.key) and not lake.exists("models", train.key)
     doc = json.loads(runner.invoke(app, status).stdout)

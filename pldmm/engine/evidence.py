@@ -142,7 +142,7 @@ def publish_targets(
     if not work:
         prune_work(dst)  # what an earlier --work left of stages published now
         return done
-    return done + publish_work(src, dst, unfinished(src, targets))
+    return done + publish_work(src, dst, unfinished(src, targets), base.max_file_bytes)
 
 
 def restore_targets(src: Lake, dst: Lake, targets: list[str]) -> list[Copied]:

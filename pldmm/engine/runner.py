@@ -94,7 +94,9 @@ def run_pipeline(
     reporter: Reporter | None = None,
     until: str | None = None,
 ) -> RunResult:
-    """Run every stage of ``spec`` in order; stages named in ``force`` are redone. With
+    """Run every stage of ``spec`` in order, but those not needed (:func:`needed_stages`:
+    missing, and every stage that reads them is cached); stages named in ``force`` are
+    redone, with what they read made first if it is missing. With
     ``until``, only that stage and what it reads run (``pldmm run --until evaluate`` leaves
     the policy stages out of a long batch job)."""
     forced = {check_stage(s) for s in force}
