@@ -180,7 +180,7 @@ class WorkArea:
     def add_user(self, key: str) -> None:
         """Name the key ``key`` as a user of this shelf (a sealed marker ``_for/<key>``), so
         that publishing ``key``'s unfinished stage carries the shelf along
-        (:func:`pldmm.lake.publish.publish_work`)."""
+        (:func:`pldmm.lake.unfinished.publish_work`)."""
         if not KEY.fullmatch(key):
             raise LakeError(f"bad key {key!r}")
         self.file_unit(f"{USERS}/{key}", lambda p: p.write_bytes(b""))

@@ -251,8 +251,9 @@ def test_a_driver_killed_alone_takes_its_workers_with_it_and_status_says_so(tmp_
         proc.kill()  # the driver alone
         proc.wait()
     _wait_for(lambda: not any(_alive(w) for w in workers), timeout=30)
-    lake = open_lake(lake_dir)
-    assert not lake.leases.is_held("models", train.key) and not lake.exists("models", train.key)
+    lake = open_lake(lake_dir)  # (a zombie's other threads may still hold its files a moment)
+    _wait_for(lambda: not lake.leases.is_held("models", train.key), timeout=30)
+    assert not lake.exists("models", train.key)
     doc = json.loads(runner.invoke(app, status).stdout)
     assert doc["counts"] == {"done": 0, "running": 0, "failed": 0, "pending": 1}
     assert doc["last_run"]["alive"] is False

@@ -7,7 +7,7 @@ every cell's), and of those the artifacts the lake holds are taken;
 :func:`pldmm.lake.publish.closure` adds everything upstream. A stage of a file that has not run
 yet is simply not there: publishing a sweep in the middle of its run publishes what finished,
 and, with ``work=True``, the resumable state (checkpoints, finished units) of its stages that
-were under way (:func:`pldmm.lake.publish.publish_work`), which ``restore`` brings back.
+were under way (:func:`pldmm.lake.unfinished.publish_work`), which ``restore`` brings back.
 Each evaluate artifact's published note carries its §5.3 readings
 (:func:`pldmm.report.metrics.readings_note`), so the report reads it whole even where the size
 rule left its per-step error files out.
@@ -22,16 +22,9 @@ from pldmm.engine.errors import PipelineError
 from pldmm.engine.spec import load_spec, named_file
 from pldmm.engine.sweep import load_sweep
 from pldmm.lake.errors import MissingArtifactError
-from pldmm.lake.publish import (
-    Copied,
-    PublishRule,
-    prune_work,
-    publish,
-    publish_work,
-    restore,
-    restore_work,
-)
+from pldmm.lake.publish import Copied, PublishRule, publish, restore
 from pldmm.lake.store import Artifact, Lake
+from pldmm.lake.unfinished import prune_work, publish_work, restore_work
 from pldmm.report.metrics import readings_note
 
 
