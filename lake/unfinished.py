@@ -184,17 +184,19 @@ def publish_work(
     for (kind, name), keys in shelves(src).items():
         for key in keys:
             users.setdefault((kind, key), []).append(name)
+    keep_of = {  # per kind: what of a shelf goes in (the markers of that kind's pending keys)
+        kind: _shelf_entries({k for c, k in pending if c == kind}, max_unit_bytes)
+        for kind in {c for c, _ in pending}
+    }
     out: list[Copied] = []
     copied: set[tuple[str, str]] = set()
     for kind, key in pending:
         wanted = partial(_absent, src, kind, key)  # asked after the copy: committed meanwhile?
         if src.has_work(kind, key):
             out += _put_area(src, dst, WORK, kind, key, replace=True, wanted=wanted)
-        mine = {k for c, k in pending if c == kind}
         for name in users.get((kind, key), []):
             if (kind, name) not in copied:
-                keep = _shelf_entries(mine, max_unit_bytes)
-                got = _put_area(src, dst, UNITS, kind, name, True, wanted, keep)
+                got = _put_area(src, dst, UNITS, kind, name, True, wanted, keep_of[kind])
                 copied |= {(kind, name)} if got else set()
                 out += got
     prune_work(dst)
