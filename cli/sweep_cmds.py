@@ -78,7 +78,7 @@ def _lake_uri(lake: str) -> str:
 def _plan_doc(sweep: Sweep, lake, published: Lake | None = None) -> dict:
     units = units_of(sweep)
     specs = {k: (u.stage, u.kind, sweep.cells[u.cell].spec) for k, u in units.items()}
-    rates = RateBook.from_lake(lake, specs)
+    rates = RateBook.from_lake(lake, specs, published)
     state = lake_state(sweep, lake, published)
     cells, missing_seconds = [], 0.0
     counted: set[str] = set()

@@ -452,6 +452,16 @@ def test_a_lean_publish_leaves_out_what_was_read_and_the_restored_sweep_makes_no
     assert report.exit_code == 0, report.output
     res = _cli("lake", "restore", "--from", str(results), "--lake", str(tmp_path / "second"))
     assert res.exit_code == 0, res.output
+
+    def spent(lake, *published):
+        cmd = ["sweep", "plan", str(path), "--lake", str(lake), *published, "--json"]
+        doc = json.loads(_cli(*cmd).stdout)
+        return doc["spent_units"]["timed"], doc["spent_cpu_seconds"]
+
+    # the CPU time spent travels in the manifests, payload or not: the plan reads it there
+    assert spent(work)[0] == 5
+    assert spent(tmp_path / "second", "--published", str(results)) == spent(work)
+    assert spent(tmp_path / "second")[0] == 2  # without it: only what was restored
     cmd = ["sweep", "run", str(path), "--lake", str(tmp_path / "second"), "--json", "-q"]
     doc = json.loads(_cli(*cmd).stdout)
     assert doc["units"]["done"] == 0 and doc["units"]["not_needed"] == 3  # behavior, data, model

@@ -233,14 +233,21 @@ class RateBook:
         self.spent = spent
 
     @classmethod
-    def from_lake(cls, lake, units: dict[str, tuple[str, str, PipelineSpec]]) -> RateBook:
+    def from_lake(
+        cls, lake, units: dict[str, tuple[str, str, PipelineSpec]], published=None
+    ) -> RateBook:
         """Rates from the committed artifacts of ``units`` (key -> (stage, kind, spec)) that
-        carry a timing (artifacts of other pipelines have no spec to size their work by)."""
+        carry a timing (artifacts of other pipelines have no spec to size their work by).
+
+        ``published``: a published lake read for the units the working lake lacks, so that a
+        restored lake still counts the time of artifacts whose payload was not published
+        (``--lean``, the size rule): their manifests travel even where their files do not."""
         samples, spent, timed, resumed = [], 0.0, 0, 0
         for key, (stage, kind, spec) in units.items():
-            if not lake.exists(kind, key):
+            source = lake if lake.exists(kind, key) else published
+            if source is None or not source.exists(kind, key):
                 continue
-            timing = lake.get(kind, key).manifest.get("timing") or {}
+            timing = source.get(kind, key).manifest.get("timing") or {}
             # CPU seconds where the manifest has them (a loaded machine stretches wall time)
             seconds = timing.get("cpu_seconds") or timing.get("seconds")
             if isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0:
