@@ -223,8 +223,17 @@ def test_a_killed_meta_training_resumes_from_its_last_checkpoint(
         with pytest.raises(KeyboardInterrupt):
             run_stage(make_context(fresh, spec, KilledAtStep3(False)), code)
         logged = Logged(False)
+        if code == "merpo":  # its checkpoint holds what pretraining made: no second pretraining
+            from pldmm_offline.omrl.merpo import MerPO
+
+            def again(self):
+                raise AssertionError("the resumed MerPO pretrained again")
+
+            monkeypatch.setattr(MerPO, "pretrain", again)
         run_stage(make_context(fresh, spec, logged), code)
         assert f"{code}: resuming meta-training at step 2" in logged.lines
+        restored = f"{code}: pretraining restored from the checkpoint" in logged.lines
+        assert restored == (code == "merpo")
         k = plan(spec)[code]
         done, again = whole.get(k.kind, k.key), fresh.get(k.kind, k.key)
         for name in ("results.json", f"{code}.pt"):

@@ -297,11 +297,15 @@ def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
     train = [_unit_batch(d, low, high) for _, d in load_split(ctx, "train")]
     test = [(t, _unit_batch(d, low, high)) for t, d in load_split(ctx, "test")]
     method = methods()[code][1](train, cfg)
-    pre_losses = method.pretrain()  # deterministic: a resumed run pretrains again, then restores
     curves: dict[str, list[list[float]]] = {t["task_id"]: [] for t, _ in test}
     work = ctx.lake.work(ctx.keys[code].kind, ctx.keys[code].key)
     resumable = isinstance(method, Resumable) and bool(method.RESUMABLE)
     saved = work.load_checkpoint("meta-training", ctx.device) if resumable else None
+    if saved is not None and saved.get("pretraining") is not None:
+        pre_losses = cast(Resumable, method).restore_pretraining(saved["pretraining"])
+        ctx.reporter.log(f"{code}: pretraining restored from the checkpoint")
+    else:  # deterministic: a resumed run of a method without pretraining_state pretrains again
+        pre_losses = method.pretrain()
 
     def returns_of(i: int, params: dict, adapted: Any) -> np.ndarray:
         def to_env(obs: torch.Tensor) -> torch.Tensor:
@@ -324,7 +328,10 @@ def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
         curve so far."""
         nonlocal saved_at
         if resumable:
-            state = {"method": cast(Resumable, method).training_state(), "curves": curves}
+            trainer = cast(Resumable, method)
+            state = {"method": trainer.training_state(), "curves": curves}
+            if (pretraining := trainer.pretraining_state()) is not None:
+                state["pretraining"] = pretraining
             work.save_checkpoint("meta-training", to_cpu(state))
         saved_at = time.monotonic()
 

@@ -164,6 +164,7 @@ class MerPOConfig(RangedConfig):
                 f"rollout_batch {self.rollout_batch} exceeds model_buffer {self.model_buffer}"
             )
 
+
 # ----- data ---------------------------------------------------------------------------------
 class TaskBuffer:
     """Transitions of T tasks in (T, capacity, ·) columns: per-task FIFO writes of any number
@@ -565,6 +566,7 @@ class MerPO(Resumable):
         self.meta_opt = torch.optim.Adam(self.meta.parameters(), lr=cfg.meta_lr)
         self.rac: RAC | None = None
         self.step = 0
+        self.pretrain_losses: list[float] = []
 
     # ----- OfflineMetaPolicy ---------------------------------------------------------------
     def pretrain(self) -> list[float]:
@@ -575,7 +577,31 @@ class MerPO(Resumable):
         z = torch.stack([infer_latent(self.model, self.tasks.first(i), self.cfg) for i in range(n)])
         behaviour = fit_behaviour(self.tasks, self.cfg, self.generator)
         self.rac = RAC(self.model, z, self.tasks, behaviour, self.meta, self.cfg, self.generator)
+        self.pretrain_losses = losses
         return losses
+
+    # ----- Resumable: a resumed run skips the meta-model's training --------------------------
+    def pretraining_state(self) -> dict[str, Any] | None:
+        """The training tasks' representations and behaviour policies (the meta-model itself
+        is in ``RESUMABLE``), and the meta-model's losses."""
+        if self.rac is None:
+            return None
+        behaviour = self.rac.behaviour.state_dict()
+        return {"losses": self.pretrain_losses, "z": self.rac.z, "behaviour": behaviour}
+
+    def restore_pretraining(self, state: dict[str, Any]) -> list[float]:
+        """RAC as :meth:`pretrain` builds it, from the saved representations and behaviour
+        policies; the meta-model's weights follow with the training state."""
+        self.model.requires_grad_(False)
+        t, s = self.tasks.size.shape[0], self.tasks.columns["obs"].shape[-1]
+        a = self.tasks.columns["action"].shape[-1]
+        behaviour = Actor(s, a, self.cfg.hidden, self.cfg.layers, members=t).to(self.device)
+        behaviour.load_state_dict(state["behaviour"])
+        z = state["z"].to(self.device)
+        behaviour.requires_grad_(False)
+        self.rac = RAC(self.model, z, self.tasks, behaviour, self.meta, self.cfg, self.generator)
+        self.pretrain_losses = [float(x) for x in state["losses"]]
+        return self.pretrain_losses
 
     def train_step(self) -> dict[str, float]:
         """One RAC step on every training task; every ``inner_steps`` of them, one meta-policy

@@ -54,6 +54,19 @@ class Resumable:
 
     RESUMABLE: ClassVar[tuple[str, ...]] = ()
 
+    def pretraining_state(self) -> dict[str, Any] | None:
+        """What pretraining made that ``RESUMABLE`` does not hold, and its losses, for a
+        resumed run to skip pretraining (:meth:`restore_pretraining`); None (the default, and
+        before pretraining): a resumed run pretrains again, which is deterministic. Worth it
+        where pretraining is long (MerPO's meta-model: about 1,100 CPU-s on Point-Robot)."""
+        return None
+
+    def restore_pretraining(self, state: dict[str, Any]) -> list[float]:
+        """In place of ``pretrain``: the trainer as pretraining left it, from
+        :meth:`pretraining_state`, up to what :meth:`restore_training_state` then puts back;
+        returns pretraining's losses."""
+        raise NotImplementedError(f"{type(self).__name__} pretrains again on resume")
+
     def training_state(self) -> dict[str, Any]:
         return {name: _capture(_part(self, name)) for name in self.RESUMABLE}
 
