@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from pldmm.engine.progress import Reporter
 from pldmm_offline.offpolicy import Batch
 from pldmm_offline.omrl.focal import FOCAL, FOCALConfig
 from pldmm_offline.omrl.protocol import OfflineMetaPolicy
@@ -156,29 +157,14 @@ def test_merpo_beats_a_task_blind_merpo_on_the_two_tasks():
     assert score(merpo) > score(blind) + 2.0, (score(merpo), score(blind))
 
 
-@pytest.mark.parametrize(
-    "eval_every,between", [(2, False), (4, True)], ids=["at-a-curve-point", "between-points"]
-)
-def test_a_killed_meta_training_resumes_from_its_last_checkpoint(
-    tmp_path, monkeypatch, eval_every, between
-):
-    """FOCAL, MACAW and MerPO on pipelines/omrl_quick.toml's data at budgets of seconds: a run
-    killed at step 3 resumes from its checkpoint at step 2 and commits what the uninterrupted
-    run commits, byte for byte. The checkpoint is the curve point at step 2, or, with no point
-    there, the one the stage takes between points (every OMRL_CHECKPOINT_S; here every step)."""
-    import pldmm.stages.policies as policies
-
-    every = policies.OMRL_CHECKPOINT_S
-    import contextlib
-    import shutil
+def _omrl_quick(tmp_path, eval_every):
+    """pipelines/omrl_quick.toml at budgets of seconds (two training goals, one test goal),
+    its behavior and collect stages run into the lake ``whole``: (spec, whole)."""
     from pathlib import Path
 
-    from pldmm.engine.cache import plan
-    from pldmm.engine.progress import Bar, Reporter
     from pldmm.engine.runner import run_pipeline
     from pldmm.engine.spec import load_spec
     from pldmm.lake.store import Lake
-    from pldmm.stages import make_context, run_stage
 
     text = (Path(__file__).parents[1] / "pipelines" / "omrl_quick.toml").read_text()
     pipe = tmp_path / "omrl.toml"
@@ -194,6 +180,71 @@ def test_a_killed_meta_training_resumes_from_its_last_checkpoint(
     spec = load_spec(pipe, cut)
     whole = Lake(tmp_path / "whole")
     run_pipeline(spec, whole, reporter=Reporter(False), until="collect")
+    return spec, whole
+
+
+def _fresh_lake(tmp_path, name, spec, whole):
+    """A new lake holding ``whole``'s behavior policy and data only."""
+    import shutil
+
+    from pldmm.engine.cache import plan
+    from pldmm.lake.store import Lake
+
+    fresh = Lake(tmp_path / name)
+    for stage in ("behavior", "collect"):
+        k = plan(spec)[stage]
+        shutil.copytree(whole.get(k.kind, k.key).path, fresh.root / k.kind / k.key)
+    return fresh
+
+
+class _Logged(Reporter):
+    """A reporter that keeps what the stage logs."""
+
+    def __init__(self):
+        super().__init__(False)
+        self.lines: list[str] = []
+
+    def log(self, message):
+        self.lines.append(message)
+
+
+def _no_second_pretraining(monkeypatch):
+    from pldmm_offline.omrl.merpo import MerPO
+
+    def again(self):
+        raise AssertionError("the resumed MerPO pretrained again")
+
+    monkeypatch.setattr(MerPO, "pretrain", again)
+
+
+def _same_artifact(spec, code, whole, fresh):
+    from pldmm.engine.cache import plan
+
+    k = plan(spec)[code]
+    done, again = whole.get(k.kind, k.key), fresh.get(k.kind, k.key)
+    for name in ("results.json", f"{code}.pt"):
+        assert again.file(name).read_bytes() == done.file(name).read_bytes(), (code, name)
+    return done
+
+
+@pytest.mark.parametrize(
+    "eval_every,between", [(2, False), (4, True)], ids=["at-a-curve-point", "between-points"]
+)
+def test_a_killed_meta_training_resumes_from_its_last_checkpoint(
+    tmp_path, monkeypatch, eval_every, between
+):
+    """FOCAL, MACAW and MerPO on pipelines/omrl_quick.toml's data at budgets of seconds: a run
+    killed at step 3 resumes from its checkpoint at step 2 and commits what the uninterrupted
+    run commits, byte for byte. The checkpoint is the curve point at step 2, or, with no point
+    there, the one the stage takes between points (every OMRL_CHECKPOINT_S; here every step)."""
+    import contextlib
+
+    import pldmm.stages.policies as policies
+    from pldmm.engine.progress import Bar
+    from pldmm.stages import make_context, run_stage
+
+    every = policies.OMRL_CHECKPOINT_S
+    spec, whole = _omrl_quick(tmp_path, eval_every)
 
     class KilledAtStep3(Reporter):
         @contextlib.contextmanager
@@ -205,40 +256,50 @@ def test_a_killed_meta_training_resumes_from_its_last_checkpoint(
 
             yield _Bar()
 
-    class Logged(Reporter):
-        lines: list[str] = []
-
-        def log(self, message):
-            self.lines.append(message)
-
     for code in ("focal", "macaw", "merpo"):
         monkeypatch.setattr(policies, "OMRL_CHECKPOINT_S", every)  # the reference: as shipped
         run_stage(make_context(whole, spec, Reporter(False)), code)
         if between:  # the killed run checkpoints after every step, between the curve's points
             monkeypatch.setattr(policies, "OMRL_CHECKPOINT_S", 0.0)
-        fresh = Lake(tmp_path / f"fresh-{code}")
-        for stage in ("behavior", "collect"):
-            k = plan(spec)[stage]
-            shutil.copytree(whole.get(k.kind, k.key).path, fresh.root / k.kind / k.key)
+        fresh = _fresh_lake(tmp_path, f"fresh-{code}", spec, whole)
         with pytest.raises(KeyboardInterrupt):
             run_stage(make_context(fresh, spec, KilledAtStep3(False)), code)
-        logged = Logged(False)
+        logged = _Logged()
         if code == "merpo":  # its checkpoint holds what pretraining made: no second pretraining
-            from pldmm_offline.omrl.merpo import MerPO
-
-            def again(self):
-                raise AssertionError("the resumed MerPO pretrained again")
-
-            monkeypatch.setattr(MerPO, "pretrain", again)
+            _no_second_pretraining(monkeypatch)
         run_stage(make_context(fresh, spec, logged), code)
         assert f"{code}: resuming meta-training at step 2" in logged.lines
         restored = f"{code}: pretraining restored from the checkpoint" in logged.lines
         assert restored == (code == "merpo")
-        k = plan(spec)[code]
-        done, again = whole.get(k.kind, k.key), fresh.get(k.kind, k.key)
-        for name in ("results.json", f"{code}.pt"):
-            assert again.file(name).read_bytes() == done.file(name).read_bytes(), (code, name)
+        done = _same_artifact(spec, code, whole, fresh)
         steps = [
             p[0] for p in json.loads(done.file("results.json").read_text())["results"][0]["curve"]
         ]
         assert steps == ([0, 4] if between else [0, 2, 4])
+
+
+def test_merpo_killed_in_its_first_curve_point_keeps_its_pretraining(tmp_path, monkeypatch):
+    """The checkpoint is taken as soon as pretraining ends: a MerPO killed while it adapts to
+    the test tasks for the step-0 point resumes without pretraining, takes that point, and
+    commits the uninterrupted run's bytes."""
+    import pldmm.stages.policies as policies
+    from pldmm.stages import make_context, run_stage
+
+    spec, whole = _omrl_quick(tmp_path, 2)
+    run_stage(make_context(whole, spec, Reporter(False)), "merpo")
+    fresh = _fresh_lake(tmp_path, "fresh", spec, whole)
+    real = policies.episode_returns
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(policies, "episode_returns", killed)  # the first curve point's episodes
+    with pytest.raises(KeyboardInterrupt):
+        run_stage(make_context(fresh, spec, Reporter(False)), "merpo")
+    monkeypatch.setattr(policies, "episode_returns", real)
+    _no_second_pretraining(monkeypatch)
+    logged = _Logged()
+    run_stage(make_context(fresh, spec, logged), "merpo")
+    assert "merpo: resuming meta-training at step 0" in logged.lines
+    assert "merpo: pretraining restored from the checkpoint" in logged.lines
+    _same_artifact(spec, "merpo", whole, fresh)

@@ -346,7 +346,9 @@ def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
         cast(Resumable, method).restore_training_state(saved["method"])
         curves = saved["curves"]
         ctx.reporter.log(f"{code}: resuming meta-training at step {method.step}")
-    else:
+    else:  # pretrained: a kill in the first curve point (MerPO: ~800 CPU-s) keeps pretraining
+        checkpoint()
+    if not any(curves.values()):  # the curve's point at step 0
         evaluate()
     with ctx.reporter.bar(f"{code}: meta-training", cfg.steps) as bar:
         while method.step < cfg.steps:
