@@ -26,6 +26,7 @@ from pldmm_offline.methods.registry import get_method
 
 from . import (  # noqa: F401  (register the subcommand groups)
     bench_cmds,
+    bench_methods_cmds,
     lake_cmds,
     metrics_cmds,
     publish_cmds,

@@ -193,6 +193,31 @@ def test_bench_commands_print_their_json_fields():
     )
 
 
+def test_bench_methods_times_every_model_stage_of_a_pipeline_on_its_data(tmp_path, tiny_doc):
+    """`bench methods`: PLDMM and each [baselines] method's training step on the pipeline's
+    own collected data, side by side; bad input is one line before any work."""
+    tiny_doc["baselines"] = {"methods": ["vanilla_cadm"]}
+    pipe = write_pipeline(tmp_path / "p.toml", tiny_doc)
+    lake = ["--lake", str(tmp_path / "lake")]
+    bench = ["bench", "methods", pipe, *lake, "--steps", "2"]
+    assert runner.invoke(app, ["run", pipe, *lake, "--until", "behavior", "-q"]).exit_code == 0
+    r = runner.invoke(app, bench)
+    assert r.exit_code != 0 and "pldmm collect" in r.stderr  # no data yet: run collect first
+    assert runner.invoke(app, ["run", pipe, *lake, "--until", "collect", "-q"]).exit_code == 0
+    r = runner.invoke(app, [*bench, "--json"])
+    assert r.exit_code == 0, r.output
+    rows = json.loads(r.stdout)["stages"]
+    assert [(x["stage"], x["method"]) for x in rows] == [
+        ("train", "transformer"),
+        ("train:vanilla_cadm", "vanilla_cadm"),
+    ]
+    assert all(x["cpu_s_per_step"] > 0 and x["steps"] == 2 for x in rows)
+    assert rows[0]["ratio_to_first"] == 1.0
+    assert rows[1]["ratio_to_first"] == rows[1]["cpu_s_per_step"] / rows[0]["cpu_s_per_step"]
+    r = runner.invoke(app, [*bench, "--stage", "train:persim"])
+    assert r.exit_code == 2 and "train:persim" in r.stderr and len(r.stderr.splitlines()) == 1
+
+
 def test_ppo_stage_adds_ppo_return_to_the_results(tmp_path, tiny_doc):
     tiny_doc["ppo"] = {
         "timesteps": 256,

@@ -94,3 +94,32 @@ def test_policy_stages_are_sized_by_their_networks_and_replay_data_by_its_traini
     ppo_steps = 40 * replay.behavior.timesteps  # a policy trained on each of the 40 tasks
     extra = work_of("collect", replay) - work_of("collect", mixed)
     assert extra * DEFAULT_RATES["collect"] == pytest.approx(ppo_steps * DEFAULT_RATES["behavior"])
+
+
+def test_each_model_stage_is_priced_by_its_own_method(tiny_doc):
+    """A baseline with networks of its own (CaDM, PerSim) is priced by its own rate per step ×
+    batch row, never by PLDMM's: PE-TS's step costs ~18× PLDMM's on CartPole(force) (`pldmm
+    bench methods`). Its own samples, once the lake has them, replace its default; a method
+    sized by the decoder with no samples of its own (an ablation) shares PLDMM's."""
+    from pldmm.engine.estimate import RateBook, rate_key
+
+    doc = {**tiny_doc, "baselines": {"methods": ["pets_cadm", "mlp"]}}
+    spec = spec_from_dict(doc)
+    run = spec.model_stage("train:pets_cadm")
+    assert rate_key("train:pets_cadm", spec) == "train:pets_cadm"
+    assert rate_key("adapt:pets_cadm", spec) == "adapt"
+    assert work_of("train:pets_cadm", spec) == run.train.steps * run.train.batch_size
+    pldmm = rate_key("train", spec)
+    book = RateBook([(pldmm, spec.family, 1e-9)])  # PLDMM's runs only
+    pets = book.estimate("train:pets_cadm", spec)
+    assert pets.source == "default"
+    assert pets.seconds == pytest.approx(
+        DEFAULT_RATES["train:pets_cadm"] * work_of(pets.stage, spec)
+    )
+    assert book.estimate("train:mlp", spec).seconds == pytest.approx(
+        1e-9 * work_of("train:mlp", spec)
+    )  # the ablation: PLDMM's rate on its own work
+    assert book.estimate("train:mlp", spec).source == f"lake:{spec.family}"
+    measured = RateBook([(pldmm, spec.family, 1e-9), ("train:pets_cadm", "halfcheetah_mass", 2e-3)])
+    pets = measured.estimate("train:pets_cadm", spec)
+    assert pets.source == "lake" and pets.seconds == pytest.approx(2e-3 * work_of(pets.stage, spec))

@@ -348,3 +348,40 @@ def evaluate_benchmark(
             }
         )
     return out
+
+
+def methods_benchmark(ctx: Any, stages: list[str], steps: int, warmup: int = 3) -> list[dict]:
+    """CPU and wall seconds per training step of each model stage (``train``, ``train:CODE``)
+    of ``ctx``'s pipeline at its own settings, on its own training data (the pipeline's
+    collect stage, cached in ``ctx.lake``), one stage after another in this run; each beside
+    its ratio to the first's CPU seconds. A step is the trainer's (``Trainer.train_step``)
+    from the start of the run, so the supervised encoder's are its Eq. 3 pretraining steps."""
+    from pldmm.stages.train import model_trainer
+
+    rows: list[dict] = []
+    for stage in stages:
+        trainer, data, _ = model_trainer(ctx, stage)
+        for _ in range(warmup):
+            trainer.train_step()
+        synchronize(ctx.device)
+        c0, t0 = time.process_time(), time.perf_counter()
+        for _ in range(steps):
+            trainer.train_step()
+        synchronize(ctx.device)
+        cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+        run = ctx.spec.model_stage(stage)
+        rows.append(
+            {
+                "stage": stage,
+                "method": run.method.code,
+                "batch_size": run.train.batch_size,
+                "train_transitions": len(data),
+                "steps": steps,
+                "cpu_s_per_step": cpu / steps,
+                "wall_s_per_step": wall / steps,
+            }
+        )
+    first = rows[0]["cpu_s_per_step"] if rows else 0.0
+    for row in rows:
+        row["ratio_to_first"] = row["cpu_s_per_step"] / first if first > 0 else None
+    return rows

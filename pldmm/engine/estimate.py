@@ -50,6 +50,16 @@ DEFAULT_RATES = {
     # MerPO: 0.19 meta steps per CPU-s on the same data (each runs 10 RAC steps on every task;
     # bench omrl --method merpo --steps 5); its model and BC pretraining are not counted
     "merpo": 1.0e-3,
+    # the baselines whose networks are their own, not the [model] decoder: per training step ×
+    # batch row, their CPU-s per step at batch 256 on CartPole(force) (HalfCheetah(mass) within
+    # 10 %; PerSim's 2.5×, still a thirtieth of PE-TS's), from `pldmm bench methods
+    # pipelines/claims/cartpole_force.toml --set 'baselines.methods=[...]'` (docs/benchmarks.md,
+    # "The methods' training steps side by side"). CaDM's step is E networks × batch × its
+    # M = 10 future steps through two 4 × 200 MLPs.
+    "train:vanilla_cadm": 0.0855 / 256,
+    "train:pets_cadm": 0.425 / 256,
+    "train:persim": 0.0033 / 256,
+    "train:persim_m": 0.0035 / 256,
 }
 _CONTINUOUS: dict[str, bool] = {}
 
@@ -90,8 +100,11 @@ def work_of(stage: str, spec: PipelineSpec) -> float:
         return steps
     if base in ("train", "oracle"):
         run = spec.model_stage(stage)
-        width = getattr(run.model, "decoder_width", 200)
-        return float(run.train.steps * run.train.batch_size * width * width)
+        steps = run.method.steps(run.train)  # the supervised encoder's Eq. 3 steps included
+        width = getattr(run.model, "decoder_width", None)
+        if width is None:  # the method's own networks (CaDM, PerSim): its own rate, per row
+            return float(steps * run.train.batch_size)
+        return float(steps * run.train.batch_size * width * width)
     if base == "adapt":
         return float(n_test)
     if stage == "evaluate":
@@ -213,6 +226,16 @@ def _base(stage: str) -> str:
     return stage.partition(":")[0]
 
 
+def rate_key(stage: str, spec: PipelineSpec) -> str:
+    """What a rate is learned and looked up for: a model stage's method (``train:CODE``,
+    ``[model] encoder`` for ``train``; the methods' steps differ up to 60× in cost, `pldmm
+    bench methods`), else the stage's base (``adapt:CODE`` costs as ``adapt``)."""
+    base = _base(stage)
+    if base == "train":
+        return f"train:{spec.model_stage(stage).method.code}"
+    return base
+
+
 @dataclass(frozen=True)
 class Estimate:
     stage: str
@@ -226,7 +249,7 @@ class RateBook:
     def __init__(
         self, samples: list[tuple[str, str, float]], spent: tuple[float, int, int] = (0.0, 0, 0)
     ) -> None:
-        # (stage, family, seconds per work)
+        # (rate_key, family, seconds per work)
         self.samples = samples
         # what the committed units took: (CPU seconds, units timed, of them resumed ones, whose
         # time is only the part after their resume)
@@ -257,19 +280,29 @@ class RateBook:
                 continue
             work = work_of(stage, spec)
             if seconds and work > 0:
-                samples.append((_base(stage), spec.family, float(seconds) / work))
+                samples.append((rate_key(stage, spec), spec.family, float(seconds) / work))
         return cls(samples, (spent, timed, resumed))
 
-    def rate(self, stage: str, family: str) -> tuple[float, str]:
-        stage = _base(stage)
-        same = [r for s, f, r in self.samples if s == stage and f == family]
+    def rate(self, key: str, family: str) -> tuple[float, str]:
+        """Seconds per work of ``key`` (:func:`rate_key`): the median of the lake's samples of
+        it in ``family``, else in any family, else its default. A model stage's method with no
+        rate of its own (PLDMM's ablations, a plug-in), sized by the [model] decoder, then
+        takes the median of every such method's samples (PLDMM's runs dominate them)."""
+        found = self._median({key}, family)
+        if found is None and key in DEFAULT_RATES:
+            return DEFAULT_RATES[key], "default"
+        if found is None and _base(key) == "train":
+            alike = {s for s, _, _ in self.samples if _base(s) == "train"} - set(DEFAULT_RATES)
+            found = self._median(alike, family)
+        return found or (DEFAULT_RATES.get(_base(key), 0.0), "default")
+
+    def _median(self, keys: set[str], family: str) -> tuple[float, str] | None:
+        same = [r for s, f, r in self.samples if s in keys and f == family]
         if same:
             return statistics.median(same), f"lake:{family}"
-        any_family = [r for s, _, r in self.samples if s == stage]
-        if any_family:
-            return statistics.median(any_family), "lake"
-        return DEFAULT_RATES.get(stage, 0.0), "default"
+        any_family = [r for s, _, r in self.samples if s in keys]
+        return (statistics.median(any_family), "lake") if any_family else None
 
     def estimate(self, stage: str, spec: PipelineSpec) -> Estimate:
-        rate, source = self.rate(stage, spec.family)
+        rate, source = self.rate(rate_key(stage, spec), spec.family)
         return Estimate(stage, rate * work_of(stage, spec), source)

@@ -22,10 +22,9 @@ from pldmm_offline.training import Trainer
 
 
 # ----- train and oracle -----------------------------------------------------------------
-def fit_model(ctx: StageContext, w: ArtifactWriter, stage: str) -> None:
-    """Train the model of ``stage``'s task-inference method on the training split (Algorithm
-    1 for PLDMM) and write it into ``w``; resumes from the last checkpoint of an interrupted
-    run of the same key."""
+def model_trainer(ctx: StageContext, stage: str) -> tuple[Trainer, Transitions, int]:
+    """The untrained model of ``stage``'s task-inference method on its training data, in its
+    trainer (the ``train`` stages, and ``pldmm bench methods``): (trainer, data, action dim)."""
     fam, spec = ctx.family, ctx.spec
     run = spec.model_stage(stage)
     parts = load_split(ctx, "train", spec.collect_of(stage))
@@ -34,12 +33,20 @@ def fit_model(ctx: StageContext, w: ArtifactWriter, stage: str) -> None:
     params = np.concatenate([np.tile(task_vector(fam, t["params"]), (len(d), 1)) for t, d in parts])
     index = np.concatenate([np.full(len(d), i) for i, (_, d) in enumerate(parts)])
     labels = TaskLabels.keep(run.method.needs, index, params)
-    space = fam.env(fam.nominal).action_space
-    model = run.method.build(data, action_dim(space), run.model, run.train.seed, labels)
-    train_cfg = run.train
-    trainer = Trainer(run.method, model, data, train_cfg, spec.device, labels)
+    actions = action_dim(fam.env(fam.nominal).action_space)
+    model = run.method.build(data, actions, run.model, run.train.seed, labels)
+    return Trainer(run.method, model, data, run.train, spec.device, labels), data, actions
+
+
+def fit_model(ctx: StageContext, w: ArtifactWriter, stage: str) -> None:
+    """Train the model of ``stage``'s task-inference method on the training split (Algorithm
+    1 for PLDMM) and write it into ``w``; resumes from the last checkpoint of an interrupted
+    run of the same key."""
+    run = ctx.spec.model_stage(stage)
+    trainer, data, actions = model_trainer(ctx, stage)
+    model = trainer.model
     work = ctx.lake.work(ctx.keys[stage].kind, ctx.keys[stage].key)
-    state = work.load_checkpoint("checkpoint", map_location=spec.device)
+    state = work.load_checkpoint("checkpoint", map_location=ctx.spec.device)
     if state is not None:
         trainer.load_state_dict(state)
         ctx.reporter.log(f"{stage}: resuming from checkpoint at step {trainer.step}")
@@ -57,7 +64,7 @@ def fit_model(ctx: StageContext, w: ArtifactWriter, stage: str) -> None:
         json.dumps(
             {
                 "obs_dim": data.obs_dim,
-                "action_dim": action_dim(space),
+                "action_dim": actions,
                 "discrete": data.discrete,
                 "config": run.model.to_dict(),
             },
