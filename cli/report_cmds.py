@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from pldmm.engine.errors import PipelineError
+from pldmm.engine.estimate import recorded_seconds
 from pldmm.engine.evidence import planned_keys
 from pldmm.engine.spec import named_file
 from pldmm.lake.remote import open_lake
@@ -35,17 +36,18 @@ def _keys(files: list[Path]) -> tuple[set[str], set[str]] | tuple[None, None]:
 
 def _progress(files: list[Path], lake) -> str | None:
     """How many cells of the named pipelines and sweeps ``lake`` holds every artifact of (a
-    published lake holds them without their payload where it was left out), as one line for
-    claims.md; None without files."""
+    published lake holds them without their payload where it was left out), and the CPU time
+    their units' manifests record, as one line for claims.md; None without files."""
     if not files:
         return None
     cells = [keys for f in files if (p := named_file(f)) for keys in planned_keys(p)]
     done = sum(all(lake.exists(k.kind, k.key) for k in keys.values()) for keys in cells)
     units = {k.key: k for keys in cells for k in keys.values()}
-    held = sum(lake.exists(k.kind, k.key) for k in units.values())
+    held = [k for k in units.values() if lake.exists(k.kind, k.key)]
+    spent = sum(recorded_seconds(lake.get(k.kind, k.key).manifest) or 0.0 for k in held)
     return (
-        f"Progress: {done} of {len(cells)} cells complete ({held} of {len(units)} units) in "
-        "the lake read."
+        f"Progress: {done} of {len(cells)} cells complete ({len(held)} of {len(units)} units, "
+        f"{spent / 3600:.1f} CPU hours by their manifests) in the lake read."
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 from pathlib import Path
@@ -175,6 +176,24 @@ def test_the_smoke_protocol_runs_publishes_and_is_decided_from_the_published_lak
     assert "| 2 | 0, 1 |" in text  # two seeds behind the comparisons
     cells = len(load_sweep(sweep).cells)
     assert f"Progress: {cells} of {cells} cells complete" in text  # the whole smoke protocol
+    from pldmm.engine.estimate import recorded_seconds
+
+    kinds = [d for d in results.iterdir() if d.is_dir() and not d.name.startswith("_")]
+    manifests = [json.loads(m.read_text()) for d in kinds for m in d.glob("*/_manifest.json")]
+    hours = sum(recorded_seconds(m) or 0.0 for m in manifests) / 3600
+    assert f"units, {hours:.1f} CPU hours by their manifests)" in text
+
+
+def test_recorded_seconds_reads_only_what_a_manifest_can_honestly_say():
+    from pldmm.engine.estimate import recorded_seconds
+
+    assert recorded_seconds({"timing": {"cpu_seconds": 12.5, "seconds": 30}}) == 12.5
+    assert recorded_seconds({"timing": {"seconds": 30}}) == 30.0  # wall time where no CPU time
+    bad = [{}, {"timing": "x"}, {"timing": {"cpu_seconds": True}}, {"timing": {"seconds": -1}}]
+    bad += [{"timing": {"cpu_seconds": float(x)}} for x in ("nan", "inf")]
+    bad += [{"timing": {"seconds": "12"}}]
+    for manifest in bad:
+        assert recorded_seconds(manifest) is None, manifest
 
 
 def test_docs_claims_md_is_what_the_report_regenerates_from_results(tmp_path):

@@ -243,6 +243,19 @@ class Estimate:
     source: str  # "lake:<family>" | "lake" | "default": where the rate came from
 
 
+def recorded_seconds(manifest: dict) -> float | None:
+    """What a committed unit's manifest says it took: its CPU seconds where it has them (a
+    loaded machine stretches wall time), else its wall seconds; None where it says nothing
+    usable (a manifest is untrusted input)."""
+    timing = manifest.get("timing")
+    if not isinstance(timing, dict):
+        return None
+    seconds = timing.get("cpu_seconds") or timing.get("seconds")
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)):
+        return None
+    return float(seconds) if math.isfinite(seconds) and seconds >= 0 else None
+
+
 class RateBook:
     """Seconds per unit of work, learned from the timings in a lake's manifests."""
 
@@ -270,11 +283,11 @@ class RateBook:
             source = lake if lake.exists(kind, key) else published
             if source is None or not source.exists(kind, key):
                 continue
-            timing = source.get(kind, key).manifest.get("timing") or {}
-            # CPU seconds where the manifest has them (a loaded machine stretches wall time)
-            seconds = timing.get("cpu_seconds") or timing.get("seconds")
-            if isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0:
-                spent, timed = spent + float(seconds), timed + 1
+            manifest = source.get(kind, key).manifest
+            timing = manifest.get("timing") or {}
+            seconds = recorded_seconds(manifest)
+            if seconds is not None:
+                spent, timed = spent + seconds, timed + 1
                 resumed += bool(timing.get("partial"))
             if timing.get("partial"):  # resumed, or fed by shelved units: not the whole work
                 continue
