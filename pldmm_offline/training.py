@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any, Protocol
@@ -215,26 +216,35 @@ class Trainer:
         on_checkpoint: Callable[[Trainer], None] | None = None,
         on_progress: Callable[[int, dict[str, Any]], None] | None = None,
         log_every: int = 100,
+        checkpoint_s: float | None = None,
     ) -> list[dict[str, Any]]:
         """Train until :attr:`total_steps`; call ``on_checkpoint`` every
-        ``cfg.checkpoint_every``."""
+        ``cfg.checkpoint_every`` steps and, with ``checkpoint_s``, also at the first logged
+        step once that many seconds have passed since the last call (a slow method's long
+        interval, e.g. PE-TS CaDM's 5,000 steps of 35 CPU minutes, then loses little to a
+        kill). Only at a logged step: the checkpoint holds no half-averaged log row, so a run
+        resumed from it gives the uninterrupted run's weights and history, whenever it was
+        taken."""
         self.model.train()
         acc: dict[str, float] = {}
         count = 0
+        saved_at = time.monotonic()
         while self.step < self.total_steps:
             row = self.train_step()
             for k, v in row.items():
                 acc[k] = acc.get(k, 0.0) + v
             count += 1
-            if self.step % log_every == 0 or self.step == self.total_steps:
+            logged = self.step % log_every == 0 or self.step == self.total_steps
+            if logged:
                 self.history.append({"step": self.step, **{k: v / count for k, v in acc.items()}})
                 acc, count = {}, 0
             if on_progress is not None:
                 on_progress(self.step, row)
-            if on_checkpoint is not None and (
-                self.step % self.cfg.checkpoint_every == 0 or self.step == self.total_steps
-            ):
+            due = self.step % self.cfg.checkpoint_every == 0 or self.step == self.total_steps
+            late = checkpoint_s is not None and time.monotonic() - saved_at >= checkpoint_s
+            if on_checkpoint is not None and (due or (logged and late)):
                 on_checkpoint(self)
+                saved_at = time.monotonic()
         check_parameters("training", self.step, [self.model])  # also after a resume at the end
         self.model.eval()
         return self.history

@@ -226,3 +226,35 @@ def test_oracle_decodes_once_and_its_loss_equals_the_n_context_loss():
     want = gaussian_nll(mean, log_std, target) + model.decoder.bound_penalty()
     torch.testing.assert_close(got.pred, want, rtol=1e-5, atol=1e-6)
     assert float(got.meta.detach()) == 0.0
+
+
+def test_a_timed_checkpoint_is_taken_at_a_logged_step_and_resumes_the_same_run():
+    """Trainer.run's ``checkpoint_s``: between the steps of ``checkpoint_every``, a checkpoint
+    once the seconds have passed, at the next logged step only; training resumed from one of
+    them ends with the uninterrupted run's weights and history."""
+    import io
+
+    data = toy_data([-1.0, 1.0], episodes=6)
+    cfg = TrainConfig(steps=20, batch_size=32, checkpoint_every=1000)
+
+    def trainer():
+        return Trainer(PLDMM, build_model(data, 2, SMALL, seed=0), data, cfg)
+
+    saved: dict[int, bytes] = {}
+
+    def keep(t):
+        buf = io.BytesIO()
+        torch.save(t.state_dict(), buf)
+        saved[t.step] = buf.getvalue()
+
+    whole = trainer()
+    history = whole.run(on_checkpoint=keep, log_every=5, checkpoint_s=0.0)
+    assert sorted(saved) == [5, 10, 15, 20]  # every logged step (0 s), never between them
+    untimed: dict[int, bytes] = {}
+    trainer().run(on_checkpoint=lambda t: untimed.setdefault(t.step, b""), log_every=5)
+    assert sorted(untimed) == [20]  # checkpoint_every alone: only the end
+    resumed = trainer()
+    resumed.load_state_dict(torch.load(io.BytesIO(saved[15]), weights_only=True))
+    assert resumed.run(log_every=5) == history
+    for name, w in whole.model.state_dict().items():
+        torch.testing.assert_close(resumed.model.state_dict()[name], w, rtol=0, atol=0)

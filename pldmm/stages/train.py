@@ -20,8 +20,13 @@ from pldmm_offline.data import Transitions
 from pldmm_offline.methods.protocol import TaskLabels
 from pldmm_offline.training import Trainer
 
-
 # ----- train and oracle -----------------------------------------------------------------
+# seconds of training between checkpoints where [train] checkpoint_every has none (it is part
+# of the key, so a slow method cannot be given a shorter one without new keys): a checkpoint
+# restores the run draw for draw (Trainer.run), so its timing changes no result
+TRAIN_CHECKPOINT_S = 600.0
+
+
 def model_trainer(ctx: StageContext, stage: str) -> tuple[Trainer, Transitions, int]:
     """The untrained model of ``stage``'s task-inference method on its training data, in its
     trainer (the ``train`` stages, and ``pldmm bench methods``): (trainer, data, action dim)."""
@@ -57,7 +62,11 @@ def fit_model(ctx: StageContext, w: ArtifactWriter, stage: str) -> None:
     start, t0 = trainer.step, time.perf_counter()
     with ctx.reporter.bar(f"{stage}: {run.method.title}", trainer.total_steps) as bar:
         bar.update(trainer.step)
-        history = trainer.run(on_checkpoint=save_checkpoint, on_progress=lambda s, _: bar.update(s))
+        history = trainer.run(
+            on_checkpoint=save_checkpoint,
+            on_progress=lambda s, _: bar.update(s),
+            checkpoint_s=TRAIN_CHECKPOINT_S,
+        )
     elapsed = time.perf_counter() - t0
     torch.save(model.to("cpu").state_dict(), w.file("model.pt"))
     w.file("model.json").write_text(
