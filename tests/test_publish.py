@@ -483,6 +483,38 @@ def test_a_lean_publish_leaves_out_what_was_read_and_the_restored_sweep_makes_no
     assert stages["adapt"]["cached"]
 
 
+def test_a_lean_publish_leaves_out_what_is_cheap_to_remake_and_the_next_machine_remakes_it(
+    tmp_path, tiny_doc
+):
+    """--lean also leaves out the payload of a policy or dataset made in minutes
+    (LEAN_REMAKE_S) that a cell not run yet still reads; the next machine's sweep remakes it,
+    the same artifact byte for byte (its published readers' lineage holds), and finishes,
+    remaking nothing else that was published."""
+    from test_sweep import write_sweep
+
+    first = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0]\n", name="first")
+    both = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0, 1]\n", name="both")
+    work, results, second = tmp_path / "work", tmp_path / "results", tmp_path / "second"
+    assert _cli("sweep", "run", str(first), "--lake", str(work), "-q").exit_code == 0
+    res = _cli("lake", "publish", str(both), "--lake", str(work), "--to", str(results), "--lean")
+    assert res.exit_code == 0, res.output
+    by_stage = {a.manifest["inputs"]["stage"]: a for a in Lake(results).list()}
+    for stage in ("behavior", "collect"):  # seed 1 still reads them, but they take seconds
+        assert not_published(by_stage[stage].manifest), stage
+    assert _cli("lake", "restore", "--from", str(results), "--lake", str(second)).exit_code == 0
+    cmd = ["sweep", "run", str(both), "--lake", str(second), "--published", str(results)]
+    ran = _cli(*cmd, "--json", "-q")
+    assert ran.exit_code == 0, ran.output
+    doc = json.loads(ran.stdout)
+    assert all(c["state"] == "done" for c in doc["cells"])
+    assert doc["units"]["done"] == 5  # behavior and collect again, seed 1's train, adapt, evaluate
+    again = Lake(second)
+    for stage in ("behavior", "collect"):
+        k = by_stage[stage]
+        assert again.get(k.kind, k.key).digest == k.digest, stage  # the same artifact
+        assert not not_published(again.get(k.kind, k.key).manifest)  # whole, this time
+
+
 def test_a_sweep_restored_from_a_partial_publish_remakes_nothing_with_published(tmp_path, tiny_doc):
     """Where the size rule left even the products' payload out (HalfCheetah's evaluate error
     files), restore skips those artifacts; `sweep run --published results` counts them as

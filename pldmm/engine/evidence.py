@@ -19,6 +19,7 @@ from pathlib import Path
 
 from pldmm.engine.cache import StageKey, plan
 from pldmm.engine.errors import PipelineError
+from pldmm.engine.estimate import recorded_seconds
 from pldmm.engine.spec import load_spec, named_file
 from pldmm.engine.sweep import load_sweep
 from pldmm.lake.errors import MissingArtifactError
@@ -88,6 +89,23 @@ def resolve(lake: Lake, targets: list[str]) -> list[Artifact]:
 # report's files (JSON, latents), of the kinds whose payload only feeds later stages
 LEAN = PublishRule(max_file_bytes=0)
 LEAN_KINDS = ("models", "policies", "datasets")
+# ... and of one that its stage made in less CPU time than this (its manifest's, of a run that
+# was not resumed), needed or not: a stage that still reads it remakes it, byte for byte, in
+# minutes (the claims protocol's HalfCheetah Random data: 30 MB, made in 95 CPU-s)
+LEAN_REMAKE_S = 300.0
+
+
+def cheap_to_remake(a: Artifact) -> bool:
+    """Whether a lean publish leaves ``a``'s payload out for its cost (:data:`LEAN_REMAKE_S`):
+    a model, policy or dataset, made by a stage (an import is never remade) in one run whose
+    recorded time is under the bound."""
+    inputs = a.manifest.get("inputs")
+    timing = a.manifest.get("timing")
+    if a.kind not in LEAN_KINDS or not isinstance(inputs, dict) or not isinstance(timing, dict):
+        return False
+    seconds = recorded_seconds(a.manifest)
+    made = inputs.get("stage") != "import" and not timing.get("partial")
+    return made and seconds is not None and seconds < LEAN_REMAKE_S
 
 
 def consumed(lake: Lake, targets: list[str]) -> set[str]:
@@ -122,14 +140,16 @@ def publish_targets(
 ) -> list[Copied]:
     """Publish what ``targets`` name in ``src`` (and everything upstream) into ``dst``; with
     ``work``, also the resumable state of their unfinished stages; with ``lean``, a model,
-    policy or dataset that every planned stage reading it has read (:func:`consumed`) goes
-    in without its payload (:data:`LEAN`: the report reads none of it), as the size rule
-    leaves bulky files out (module doc)."""
+    policy or dataset that every planned stage reading it has read (:func:`consumed`), or that
+    is cheap to remake (:func:`cheap_to_remake`), goes in without its payload (:data:`LEAN`:
+    the report reads none of it), as the size rule leaves bulky files out (module doc)."""
     base = rule or PublishRule()
     done_with = consumed(src, targets) if lean else set()
 
     def rule_of(a: Artifact) -> PublishRule:
-        return LEAN if a.kind in LEAN_KINDS and a.key in done_with else base
+        if a.kind in LEAN_KINDS and (a.key in done_with or (lean and cheap_to_remake(a))):
+            return LEAN
+        return base
 
     done = publish(src, dst, resolve(src, targets), rule_of, derive=readings_note)
     if not work:
