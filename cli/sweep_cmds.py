@@ -265,13 +265,28 @@ def run_cmd(
     record = _record_name(sweep)
     ex = make_executor(executor, jobs, address)
     total = len(units_of(sweep))
+    held = _published(published)
+    rates = None
+    if not quiet:  # what is left, and each unit's estimate as it starts (a batch job's log)
+        plan = _plan_doc(sweep, the_lake, held)
+        left = plan["units"]["missing"]
+        reporter.log(
+            f"sweep {sweep.name}: {left} of {total} units to make, about "
+            f"{_hms(plan['estimated_cpu_seconds'])} of CPU time by `sweep plan`"
+        )
+        specs = {k: (u.stage, u.kind, sweep.cells[u.cell].spec) for k, u in units_of(sweep).items()}
+        rates = RateBook.from_lake(the_lake, specs, held)
     t0 = time.monotonic()
 
     def on_event(event: str, unit: Unit, state: SweepState) -> None:
         finished = sum(s in (*FINISHED, "failed", "blocked") for s in state.status.values())
         cell = sweep.cells[unit.cell].name
         if event == "start":
-            reporter.log(f"[{finished}/{total}] {unit.stage} started ({cell})")
+            about = ""
+            if rates is not None:
+                est = rates.estimate(unit.stage, sweep.cells[unit.cell].spec).seconds
+                about = f", about {_hms(est)} of CPU"
+            reporter.log(f"[{finished}/{total}] {unit.stage} started ({cell}{about})")
         else:
             took = state.seconds.get(unit.key)
             why = state.reasons.get(unit.key, "")
@@ -281,7 +296,7 @@ def run_cmd(
 
     try:  # the record's lease says to `sweep status` that this driver is alive
         with the_lake.record_writer(record):
-            state = run_sweep(sweep, the_lake, uri, ex, on_event, _published(published))
+            state = run_sweep(sweep, the_lake, uri, ex, on_event, held)
     finally:
         ex.close()
     doc = _state_doc(sweep, state, finished=True)

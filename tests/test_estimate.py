@@ -2,6 +2,7 @@
 counted, and `sweep plan --by-method` summing a paper-budget run's seeds per method."""
 
 import json
+import re
 
 import pytest
 from test_sweep import write_sweep
@@ -61,8 +62,11 @@ def test_plan_reports_what_the_cached_units_took(tmp_path, tiny_doc):
     """`sweep plan` adds up the CPU seconds the committed units' manifests record."""
     path = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0]\n")
     lake = ["--lake", str(tmp_path / "l")]
-    res = runner.invoke(app, ["sweep", "run", str(path), *lake, "-q"])
+    res = runner.invoke(app, ["sweep", "run", str(path), *lake])
     assert res.exit_code == 0, res.output
+    # the log says what is left before it starts, and each unit's estimate as it starts
+    assert "sweep t: 5 of 5 units to make, about " in res.stderr
+    assert re.search(r"\[0/5\] behavior started \(seed=0, about [0-9hms]+ of CPU\)", res.stderr)
     plan = json.loads(runner.invoke(app, ["sweep", "plan", str(path), *lake, "--json"]).stdout)
     manifests = list((tmp_path / "l").glob("*/*/_manifest.json"))
     timings = [json.loads(m.read_text())["timing"] for m in manifests]

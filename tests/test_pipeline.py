@@ -257,3 +257,15 @@ def test_a_baseline_that_needs_its_own_data_gets_its_own_collect(tmp_path, tiny_
     for row in result.results:
         for b in row["baselines"].values():
             assert math.isfinite(b["prediction_error"]["mean"]) and "mpc_return" not in b
+
+
+def test_a_long_log_line_stays_one_line(capsys):
+    """A batch job's log is read with grep: the reporter never wraps a message (rich would at
+    80 columns on a non-terminal), nor a progress line."""
+    message = "[12/233] train:mlp started (" + "setting=cartpole_force," * 8 + "seed=4)"
+    Reporter().log(message)
+    assert capsys.readouterr().err == message + "\n"
+    with Reporter(log_interval=0.0).bar("train: " + "x" * 120, 10) as bar:
+        bar.update(5)
+    lines = capsys.readouterr().err.splitlines()
+    assert lines and all(line.startswith("train: " + "x" * 120 + ": ") for line in lines)

@@ -67,6 +67,7 @@ class LogBar(Bar):
             f"{time.monotonic() - self.start:.0f}s",
             highlight=False,
             markup=False,
+            soft_wrap=True,
         )
 
 
@@ -102,4 +103,5 @@ class Reporter:
 
     def log(self, message: str) -> None:
         if self.enabled:
-            self.console.print(message, highlight=False, markup=False)
+            # one line per message, however long (a batch job's log is read with grep)
+            self.console.print(message, highlight=False, markup=False, soft_wrap=True)
