@@ -43,11 +43,13 @@ def _progress(files: list[Path], lake) -> str | None:
     cells = [keys for f in files if (p := named_file(f)) for keys in planned_keys(p)]
     done = sum(all(lake.exists(k.kind, k.key) for k in keys.values()) for keys in cells)
     units = {k.key: k for keys in cells for k in keys.values()}
-    held = [k for k in units.values() if lake.exists(k.kind, k.key)]
-    spent = sum(recorded_seconds(lake.get(k.kind, k.key).manifest) or 0.0 for k in held)
+    held = [lake.get(k.kind, k.key).manifest for k in units.values() if lake.exists(k.kind, k.key)]
+    spent = sum(recorded_seconds(m) or 0.0 for m in held)
+    resumed = sum(isinstance(t := m.get("timing"), dict) and bool(t.get("partial")) for m in held)
     return (
         f"Progress: {done} of {len(cells)} cells complete ({len(held)} of {len(units)} units, "
-        f"{spent / 3600:.1f} CPU hours by their manifests) in the lake read."
+        f"{spent / 3600:.1f} CPU hours by their manifests, {resumed} of them resumed: their time "
+        "after the resume only) in the lake read."
     )
 
 

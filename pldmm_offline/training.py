@@ -223,8 +223,9 @@ class Trainer:
         step once that many seconds have passed since the last call (a slow method's long
         interval, e.g. PE-TS CaDM's 5,000 steps of 35 CPU minutes, then loses little to a
         kill). Only at a logged step: the checkpoint holds no half-averaged log row, so a run
-        resumed from it gives the uninterrupted run's weights and history, whenever it was
-        taken."""
+        resumed from it gives the uninterrupted run's weights and history (as one resumed from
+        a ``checkpoint_every`` checkpoint does where that is a multiple of ``log_every``; at
+        other steps the history's next row averages only the steps after the resume)."""
         self.model.train()
         acc: dict[str, float] = {}
         count = 0

@@ -181,7 +181,8 @@ def test_the_smoke_protocol_runs_publishes_and_is_decided_from_the_published_lak
     kinds = [d for d in results.iterdir() if d.is_dir() and not d.name.startswith("_")]
     manifests = [json.loads(m.read_text()) for d in kinds for m in d.glob("*/_manifest.json")]
     hours = sum(recorded_seconds(m) or 0.0 for m in manifests) / 3600
-    assert f"units, {hours:.1f} CPU hours by their manifests)" in text
+    resumed = sum(bool(m["timing"].get("partial")) for m in manifests)
+    assert f"units, {hours:.1f} CPU hours by their manifests, {resumed} of them resumed" in text
 
 
 def test_recorded_seconds_reads_only_what_a_manifest_can_honestly_say():

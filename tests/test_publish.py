@@ -515,6 +515,43 @@ def test_a_lean_publish_leaves_out_what_is_cheap_to_remake_and_the_next_machine_
         assert not not_published(again.get(k.kind, k.key).manifest)  # whole, this time
 
 
+def test_what_is_cheap_to_remake_counts_its_lineage_and_only_honest_timings(source):
+    """A dataset's remake cost includes the behavior policy it is made from (a remake may need
+    it first); a manifest that cannot say what a remake costs (resumed, or from before the
+    flag; made off the CPU; a lineage that is missing or loops) is never cheap."""
+    from pldmm.engine.evidence import LEAN_REMAKE_S, cheap_to_remake, remake_seconds
+
+    lake = Lake(source)
+    by_stage = {a.manifest["inputs"]["stage"]: a for a in lake.list()}
+    data, policy = by_stage["collect"], by_stage["behavior"]
+    own = data.manifest["timing"]["cpu_seconds"]
+    total = remake_seconds(lake, data)
+    assert total == pytest.approx(own + policy.manifest["timing"]["cpu_seconds"])
+    assert cheap_to_remake(lake, data) and not cheap_to_remake(lake, by_stage["evaluate"])
+
+    def edit(artifact, change):
+        path = artifact.path / MANIFEST
+        manifest = json.loads(path.read_text())
+        change(manifest)
+        path.write_text(json.dumps(manifest))
+        return Lake(source).get(artifact.kind, artifact.key)
+
+    slow = edit(policy, lambda m: m["timing"].update(cpu_seconds=LEAN_REMAKE_S))
+    assert not cheap_to_remake(lake, Lake(source).get(data.kind, data.key))  # its policy's cost
+    edit(slow, lambda m: m["timing"].update(cpu_seconds=1.0))
+    for change in (
+        lambda m: m["timing"].pop("partial"),  # before the flag: maybe a resumed run
+        lambda m: m["timing"].update(partial=True),
+        lambda m: m["provenance"]["machine"].update(device="cuda:0"),
+        lambda m: m["upstream_manifests"].update({f"{data.kind}/{data.key}": "x"}),  # a loop
+        lambda m: m["upstream_manifests"].update({"policies/" + "0" * 24: "x"}),  # missing
+    ):
+        original = json.loads((data.path / MANIFEST).read_text())
+        assert not cheap_to_remake(lake, edit(data, change))
+        (data.path / MANIFEST).write_text(json.dumps(original))
+    assert cheap_to_remake(lake, Lake(source).get(data.kind, data.key))
+
+
 def test_a_sweep_restored_from_a_partial_publish_remakes_nothing_with_published(tmp_path, tiny_doc):
     """Where the size rule left even the products' payload out (HalfCheetah's evaluate error
     files), restore skips those artifacts; `sweep run --published results` counts them as

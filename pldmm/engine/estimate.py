@@ -3,9 +3,11 @@
 Every committed artifact records its stage's wall and CPU seconds in its manifest (``timing``).
 A stage's cost is modelled as ``work × seconds-per-work``, where *work* is a proxy that grows
 linearly with the stage's budget (:func:`work_of`: environment steps for behavior and collect,
-gradient steps × batch rows × decoder width² for training, model rows planned for evaluate,
-…) and *seconds-per-work* is learned from the lake: the median over committed artifacts of the
-same stage and family, else of the same stage, else :data:`DEFAULT_RATES`, measured on the
+gradient steps × batch rows × decoder width² for training, × batch rows alone for a baseline
+with networks of its own, model rows planned for evaluate, …) and *seconds-per-work* is
+learned from the lake per stage, and per method for training (:func:`rate_key`): the median
+over committed artifacts of the same key and family, else of the same key, else
+:data:`DEFAULT_RATES`, measured on the
 reference machine (2 cores, CPU torch), in CPU seconds of one thread (a manifest's
 ``cpu_seconds``, else its wall ``seconds``). A ``partial`` timing (a stage resumed from its
 scratch state, or fed by shelved units) is not a whole stage's and teaches no rate; artifacts

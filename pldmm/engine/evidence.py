@@ -89,23 +89,57 @@ def resolve(lake: Lake, targets: list[str]) -> list[Artifact]:
 # report's files (JSON, latents), of the kinds whose payload only feeds later stages
 LEAN = PublishRule(max_file_bytes=0)
 LEAN_KINDS = ("models", "policies", "datasets")
-# ... and of one that its stage made in less CPU time than this (its manifest's, of a run that
-# was not resumed), needed or not: a stage that still reads it remakes it, byte for byte, in
-# minutes (the claims protocol's HalfCheetah Random data: 30 MB, made in 95 CPU-s)
+# ... and of one that can be remade, with everything it was made from, in less CPU time than
+# this (by the manifests of whole runs on the CPU), needed or not: a stage that still reads it
+# remakes it, byte for byte, in minutes (the claims protocol's HalfCheetah Random data: 30 MB
+# in two datasets, made in 86 CPU-s)
 LEAN_REMAKE_S = 300.0
 
 
-def cheap_to_remake(a: Artifact) -> bool:
+def cheap_to_remake(lake: Lake, a: Artifact) -> bool:
     """Whether a lean publish leaves ``a``'s payload out for its cost (:data:`LEAN_REMAKE_S`):
-    a model, policy or dataset, made by a stage (an import is never remade) in one run whose
-    recorded time is under the bound."""
-    inputs = a.manifest.get("inputs")
-    timing = a.manifest.get("timing")
-    if a.kind not in LEAN_KINDS or not isinstance(inputs, dict) or not isinstance(timing, dict):
+    a model, policy or dataset whose :func:`remake_seconds` are under the bound."""
+    if a.kind not in LEAN_KINDS:
         return False
-    seconds = recorded_seconds(a.manifest)
-    made = inputs.get("stage") != "import" and not timing.get("partial")
-    return made and seconds is not None and seconds < LEAN_REMAKE_S
+    seconds = remake_seconds(lake, a)
+    return seconds is not None and seconds < LEAN_REMAKE_S
+
+
+def remake_seconds(lake: Lake, a: Artifact, seen: frozenset[str] = frozenset()) -> float | None:
+    """CPU seconds to remake ``a`` and every model, policy and dataset upstream of it (whose
+    payload may be left out too, so a remake of ``a`` may need them first), by their
+    manifests; None where one cannot say it honestly: an import (never remade), a run resumed
+    or from before the ``partial`` flag (its time is not the whole work), one not made on the
+    CPU (elsewhere a remake need not give the same bytes), a lineage that is missing or loops
+    (a manifest is untrusted input)."""
+    m, ref = a.manifest, f"{a.kind}/{a.key}"
+    timing, inputs, machine = m.get("timing"), m.get("inputs"), _machine(m)
+    if not (isinstance(timing, dict) and isinstance(inputs, dict)) or ref in seen:
+        return None
+    seconds = recorded_seconds(m)
+    whole = timing.get("partial") is False and machine.get("device") == "cpu"
+    if seconds is None or not whole or inputs.get("stage") == "import":
+        return None
+    upstream = m.get("upstream_manifests") or {}
+    if not isinstance(upstream, dict):
+        return None
+    for up in upstream:
+        kind, _, key = str(up).partition("/")
+        if kind not in LEAN_KINDS:
+            continue
+        if not lake.exists(kind, key):
+            return None
+        more = remake_seconds(lake, lake.get(kind, key), seen | {ref})
+        if more is None:
+            return None
+        seconds += more
+    return seconds
+
+
+def _machine(manifest: dict) -> dict:
+    provenance = manifest.get("provenance")
+    machine = provenance.get("machine") if isinstance(provenance, dict) else None
+    return machine if isinstance(machine, dict) else {}
 
 
 def consumed(lake: Lake, targets: list[str]) -> set[str]:
@@ -147,7 +181,7 @@ def publish_targets(
     done_with = consumed(src, targets) if lean else set()
 
     def rule_of(a: Artifact) -> PublishRule:
-        if a.kind in LEAN_KINDS and (a.key in done_with or (lean and cheap_to_remake(a))):
+        if a.kind in LEAN_KINDS and (a.key in done_with or (lean and cheap_to_remake(src, a))):
             return LEAN
         return base
 

@@ -595,8 +595,9 @@ class MerPO(Resumable):
         self.model.requires_grad_(False)
         t, s = self.tasks.size.shape[0], self.tasks.columns["obs"].shape[-1]
         a = self.tasks.columns["action"].shape[-1]
-        behaviour = Actor(s, a, self.cfg.hidden, self.cfg.layers, members=t).to(self.device)
-        behaviour.load_state_dict(state["behaviour"])
+        with seeded(self.cfg.seed):  # as fit_behaviour builds it: no global RNG is drawn
+            behaviour = Actor(s, a, self.cfg.hidden, self.cfg.layers, members=t)
+        behaviour.to(self.device).load_state_dict(state["behaviour"])
         z = state["z"].to(self.device)
         behaviour.requires_grad_(False)
         self.rac = RAC(self.model, z, self.tasks, behaviour, self.meta, self.cfg, self.generator)

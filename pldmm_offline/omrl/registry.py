@@ -31,5 +31,3 @@ def methods() -> dict[str, tuple[type, Constructor]]:
     }
     assert tuple(found) == CODES
     return found
-
-
