@@ -268,4 +268,7 @@ def test_a_long_log_line_stays_one_line(capsys):
     with Reporter(log_interval=0.0).bar("train: " + "x" * 120, 10) as bar:
         bar.update(5)
     lines = capsys.readouterr().err.splitlines()
-    assert lines and all(line.startswith("train: " + "x" * 120 + ": ") for line in lines)
+    assert len(lines) == 1 and lines[0].startswith("train: " + "x" * 120 + ": 5/10 (50%) ")
+    with Reporter(log_interval=3600.0).bar("collect", 4) as bar:  # no line before the end
+        bar.update(4)
+    assert capsys.readouterr().err.startswith("collect: 4/4 (100%) ")

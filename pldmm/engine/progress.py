@@ -48,6 +48,7 @@ class LogBar(Bar):
             interval,
         )
         self.done = 0.0
+        self.emitted: float | None = None  # the count of the last line printed
         self.start = self.last = time.monotonic()
 
     def advance(self, n: float = 1.0) -> None:
@@ -61,6 +62,7 @@ class LogBar(Bar):
             self.emit()
 
     def emit(self) -> None:
+        self.emitted = self.done
         pct = 100.0 * self.done / self.total if self.total else 100.0
         self.console.print(
             f"{self.description}: {self.done:g}/{self.total:g} ({pct:.0f}%) "
@@ -87,7 +89,8 @@ class Reporter:
         if not self.console.is_terminal:
             bar = LogBar(self.console, description, total, self.log_interval)
             yield bar
-            bar.emit()
+            if bar.emitted != bar.done:  # the last line, unless it was just printed
+                bar.emit()
             return
         progress = Progress(
             TextColumn("{task.description}"),
