@@ -36,7 +36,9 @@ bench_app = typer.Typer(
     help="Benchmarks of the hot loops (numbers for notes, not tests).", no_args_is_help=True
 )
 app.add_typer(bench_app, name="bench")
-out = Console()
+# tables on stdout: a terminal's own width; piped into a file or a batch log, 160 columns
+# rather than rich's 80, which truncate the wide ones (`sweep plan --by-method`, the cells)
+out = Console() if sys.stdout.isatty() else Console(width=160)
 
 LakeOpt = Annotated[
     str,
