@@ -75,10 +75,17 @@ def _lake_uri(lake: str) -> str:
     return str(Path(lake.removeprefix("file://")).resolve())
 
 
-def _plan_doc(sweep: Sweep, lake, published: Lake | None = None) -> dict:
+def _rates(sweep: Sweep, lake, published: Lake | None = None) -> RateBook:
+    """The rates the lakes' timings teach for the units of ``sweep``."""
+    specs = {k: (u.stage, u.kind, sweep.cells[u.cell].spec) for k, u in units_of(sweep).items()}
+    return RateBook.from_lake(lake, specs, published)
+
+
+def _plan_doc(
+    sweep: Sweep, lake, published: Lake | None = None, rates: RateBook | None = None
+) -> dict:
     units = units_of(sweep)
-    specs = {k: (u.stage, u.kind, sweep.cells[u.cell].spec) for k, u in units.items()}
-    rates = RateBook.from_lake(lake, specs, published)
+    rates = rates or _rates(sweep, lake, published)
     state = lake_state(sweep, lake, published)
     cells, missing_seconds = [], 0.0
     counted: set[str] = set()
@@ -268,14 +275,13 @@ def run_cmd(
     held = _published(published)
     rates = None
     if not quiet:  # what is left, and each unit's estimate as it starts (a batch job's log)
-        plan = _plan_doc(sweep, the_lake, held)
+        rates = _rates(sweep, the_lake, held)
+        plan = _plan_doc(sweep, the_lake, held, rates)
         left = plan["units"]["missing"]
         reporter.log(
             f"sweep {sweep.name}: {left} of {total} units to make, about "
             f"{_hms(plan['estimated_cpu_seconds'])} of CPU time by `sweep plan`"
         )
-        specs = {k: (u.stage, u.kind, sweep.cells[u.cell].spec) for k, u in units_of(sweep).items()}
-        rates = RateBook.from_lake(the_lake, specs, held)
     t0 = time.monotonic()
 
     def on_event(event: str, unit: Unit, state: SweepState) -> None:
