@@ -175,6 +175,10 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed)
         self.step = 0
         self.history: list[dict[str, Any]] = []  # one row per logged step
+        # the open log row: loss sums and their count since the last logged step (state, so
+        # that a run resumed from a checkpoint at any step logs the uninterrupted run's rows)
+        self._acc: dict[str, float] = {}
+        self._count = 0
 
     @property
     def total_steps(self) -> int:
@@ -189,6 +193,7 @@ class Trainer:
             "step": self.step,
             "rng": json.dumps(self.rng.bit_generator.state),
             "history": json.dumps(self.history),
+            "open_row": json.dumps({"sums": self._acc, "count": self._count}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -197,6 +202,10 @@ class Trainer:
         self.step = int(state["step"])
         self.rng.bit_generator.state = json.loads(state["rng"])
         self.history = json.loads(state["history"])
+        # a checkpoint from before the open row was saved: taken at a logged step (none open)
+        row: dict[str, Any] = json.loads(state.get("open_row", '{"sums": {}, "count": 0}'))
+        self._acc = {str(k): float(v) for k, v in row["sums"].items()}
+        self._count = int(row["count"])
 
     def train_step(self) -> dict[str, float]:
         batch = self.sample(self.rng)
@@ -219,31 +228,27 @@ class Trainer:
         checkpoint_s: float | None = None,
     ) -> list[dict[str, Any]]:
         """Train until :attr:`total_steps`; call ``on_checkpoint`` every
-        ``cfg.checkpoint_every`` steps and, with ``checkpoint_s``, also at the first logged
-        step once that many seconds have passed since the last call (a slow method's long
-        interval, e.g. PE-TS CaDM's 5,000 steps of 35 CPU minutes, then loses little to a
-        kill). Only at a logged step: the checkpoint holds no half-averaged log row, so a run
-        resumed from it gives the uninterrupted run's weights and history (as one resumed from
-        a ``checkpoint_every`` checkpoint does where that is a multiple of ``log_every``; at
-        other steps the history's next row averages only the steps after the resume)."""
+        ``cfg.checkpoint_every`` steps and, with ``checkpoint_s``, also at the first step once
+        that many seconds have passed since the last call (a slow method's long interval, e.g.
+        PE-TS CaDM's 5,000 steps of 35 CPU minutes, then loses little to a kill). The open log
+        row is part of the state, so a run resumed from any checkpoint gives the uninterrupted
+        run's weights and history."""
         self.model.train()
-        acc: dict[str, float] = {}
-        count = 0
         saved_at = time.monotonic()
         while self.step < self.total_steps:
             row = self.train_step()
             for k, v in row.items():
-                acc[k] = acc.get(k, 0.0) + v
-            count += 1
-            logged = self.step % log_every == 0 or self.step == self.total_steps
-            if logged:
-                self.history.append({"step": self.step, **{k: v / count for k, v in acc.items()}})
-                acc, count = {}, 0
+                self._acc[k] = self._acc.get(k, 0.0) + v
+            self._count += 1
+            if self.step % log_every == 0 or self.step == self.total_steps:
+                mean = {k: v / self._count for k, v in self._acc.items()}
+                self.history.append({"step": self.step, **mean})
+                self._acc, self._count = {}, 0
             if on_progress is not None:
                 on_progress(self.step, row)
             due = self.step % self.cfg.checkpoint_every == 0 or self.step == self.total_steps
             late = checkpoint_s is not None and time.monotonic() - saved_at >= checkpoint_s
-            if on_checkpoint is not None and (due or (logged and late)):
+            if on_checkpoint is not None and (due or late):
                 on_checkpoint(self)
                 saved_at = time.monotonic()
         check_parameters("training", self.step, [self.model])  # also after a resume at the end

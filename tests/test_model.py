@@ -228,10 +228,11 @@ def test_oracle_decodes_once_and_its_loss_equals_the_n_context_loss():
     assert float(got.meta.detach()) == 0.0
 
 
-def test_a_timed_checkpoint_is_taken_at_a_logged_step_and_resumes_the_same_run():
+def test_a_run_resumed_from_any_checkpoint_ends_as_the_uninterrupted_one():
     """Trainer.run's ``checkpoint_s``: between the steps of ``checkpoint_every``, a checkpoint
-    once the seconds have passed, at the next logged step only; training resumed from one of
-    them ends with the uninterrupted run's weights and history."""
+    once the seconds have passed; the open log row is saved with it, so training resumed from
+    any of them, between logged steps too, ends with the uninterrupted run's weights and
+    history, row for row."""
     import io
 
     data = toy_data([-1.0, 1.0], episodes=6)
@@ -249,12 +250,14 @@ def test_a_timed_checkpoint_is_taken_at_a_logged_step_and_resumes_the_same_run()
 
     whole = trainer()
     history = whole.run(on_checkpoint=keep, log_every=5, checkpoint_s=0.0)
-    assert sorted(saved) == [5, 10, 15, 20]  # every logged step (0 s), never between them
+    assert sorted(saved) == list(range(1, 21))  # 0 s: after every step
+    assert [row["step"] for row in history] == [5, 10, 15, 20]
     untimed: dict[int, bytes] = {}
     trainer().run(on_checkpoint=lambda t: untimed.setdefault(t.step, b""), log_every=5)
     assert sorted(untimed) == [20]  # checkpoint_every alone: only the end
-    resumed = trainer()
-    resumed.load_state_dict(torch.load(io.BytesIO(saved[15]), weights_only=True))
-    assert resumed.run(log_every=5) == history
-    for name, w in whole.model.state_dict().items():
-        torch.testing.assert_close(resumed.model.state_dict()[name], w, rtol=0, atol=0)
+    for step in (13, 15):  # inside a log row (its first 3 steps' losses saved), at its end
+        resumed = trainer()
+        resumed.load_state_dict(torch.load(io.BytesIO(saved[step]), weights_only=True))
+        assert resumed.run(log_every=5) == history, step
+        for name, w in whole.model.state_dict().items():
+            torch.testing.assert_close(resumed.model.state_dict()[name], w, rtol=0, atol=0)
