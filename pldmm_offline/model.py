@@ -59,6 +59,24 @@ class MetaModelConfig(RangedConfig):
             )
 
 
+def weight_macs(module: nn.Module) -> int:
+    """Multiply-accumulates of one input row through every weight matrix of ``module``
+    (biases and norms left out; an ensemble's (E, in, out) weights count E × in × out, each
+    member seeing the row): the unit of the methods' training-step cost
+    (:meth:`~pldmm_offline.methods.protocol.TaskInference.step_macs`)."""
+    return sum(
+        p.numel() for name, p in module.named_parameters() if p.ndim >= 2 and "bias" not in name
+    )
+
+
+def context_macs(encoder: nn.Module, cfg: MetaModelConfig) -> int:
+    """Multiply-accumulates of encoding one context of L points: the encoder's own count
+    (``macs_per_context()``) where it has one, else every weight applied to each of the L
+    points (a per-point encoder, as the transformer's linear maps are)."""
+    own = getattr(encoder, "macs_per_context", None)
+    return int(own()) if callable(own) else cfg.context_length * weight_macs(encoder)
+
+
 class Normalizer(nn.Module):
     """Per-dimension affine normalization whose statistics travel in the state dict."""
 
@@ -181,6 +199,13 @@ class ContextEncoder(nn.Module):
             layer, num_layers=cfg.encoder_layers, enable_nested_tensor=False
         )
         self.to_latent = nn.Linear(cfg.encoder_width, cfg.latent_dim)
+        self._shape = (cfg.context_length, cfg.encoder_width, cfg.encoder_layers)
+
+    def macs_per_context(self) -> int:
+        """Every weight on each of the L points, and each layer's attention: L² scores and L²
+        weighted sums of width W (the part that grows as L², 8 % of the whole at L = 20)."""
+        length, width, layers = self._shape
+        return length * weight_macs(self) + layers * 2 * length * length * width
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points (..., L, P) -> z (..., Z)."""
@@ -197,6 +222,10 @@ class MLPContextEncoder(nn.Module):
     def __init__(self, point_dim: int, cfg: MetaModelConfig) -> None:
         super().__init__()
         self.net = mlp(point_dim * cfg.context_length, cfg.mlp_encoder_width, 2, cfg.latent_dim)
+
+    def macs_per_context(self) -> int:
+        """One row: the flattened context."""
+        return weight_macs(self)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points (..., L, P) -> z (..., Z)."""

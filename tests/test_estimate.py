@@ -101,18 +101,18 @@ def test_policy_stages_are_sized_by_their_networks_and_replay_data_by_its_traini
 
 
 def test_each_model_stage_is_priced_by_its_own_method(tiny_doc):
-    """A baseline with networks of its own (CaDM, PerSim) is priced by its own rate per step ×
-    batch row, never by PLDMM's: PE-TS's step costs ~18× PLDMM's on CartPole(force) (`pldmm
-    bench methods`). Its own samples, once the lake has them, replace its default; a method
-    sized by the decoder with no samples of its own (an ablation) shares PLDMM's."""
-    from pldmm.engine.estimate import RateBook, rate_key
+    """A training run's work is its steps × its method's MACs per step; each baseline has its
+    own rate per MAC (PerSim's is 3× CaDM's, `pldmm bench methods`). Its own samples, once the
+    lake has them, replace its default; a method with no samples or default of its own (an
+    ablation) shares PLDMM's."""
+    from pldmm.engine.estimate import RateBook, rate_key, step_macs
 
     doc = {**tiny_doc, "baselines": {"methods": ["pets_cadm", "mlp"]}}
     spec = spec_from_dict(doc)
     run = spec.model_stage("train:pets_cadm")
     assert rate_key("train:pets_cadm", spec) == "train:pets_cadm"
     assert rate_key("adapt:pets_cadm", spec) == "adapt"
-    assert work_of("train:pets_cadm", spec) == run.train.steps * run.train.batch_size
+    assert work_of("train:pets_cadm", spec) == run.train.steps * step_macs(run, spec.family)
     pldmm = rate_key("train", spec)
     book = RateBook([(pldmm, spec.family, 1e-9)])  # PLDMM's runs only
     pets = book.estimate("train:pets_cadm", spec)
@@ -127,3 +127,44 @@ def test_each_model_stage_is_priced_by_its_own_method(tiny_doc):
     measured = RateBook([(pldmm, spec.family, 1e-9), ("train:pets_cadm", "halfcheetah_mass", 2e-3)])
     pets = measured.estimate("train:pets_cadm", spec)
     assert pets.source == "lake" and pets.seconds == pytest.approx(2e-3 * work_of(pets.stage, spec))
+
+
+def test_a_training_step_costs_what_its_method_computes(tiny_doc):
+    """step_macs follows what a step runs: the transformer encodes each of the L points of
+    every context (its work grows with L), the MLP encoder one flattened row per context
+    (only its first layer grows), the one-hot code reads no context (L changes nothing);
+    PE-TS CaDM is 5 networks of Vanilla's size (its forward model outputs a log std too),
+    each running M future steps; a plug-in without the hook counts every weight once per
+    batch row."""
+    from pldmm.engine.estimate import step_macs
+    from pldmm_offline.methods.registry import get_method
+    from pldmm_offline.model import weight_macs
+
+    def work(stage, **sections):
+        doc = {
+            **tiny_doc,
+            "model": {**tiny_doc["model"], "latent_dim": 8},  # one-hot: a code per task
+            "baselines": {"methods": ["mlp", "onehot", "vanilla_cadm", "pets_cadm"]},
+        }
+        for section, values in sections.items():
+            doc = {**doc, section: {**doc.get(section, {}), **values}}
+        return work_of(stage, spec_from_dict(doc))
+
+    short, long = {"context_length": 5}, {"context_length": 20}
+    grow = work("train", model=long) - work("train", model=short)
+    grow_mlp = work("train:mlp", model=long) - work("train:mlp", model=short)
+    assert grow > 0 and 0 < grow_mlp < grow
+    assert work("train:onehot", model=long) == work("train:onehot", model=short)
+    pets, vanilla = work("train:pets_cadm"), work("train:vanilla_cadm")
+    assert 5 < pets / vanilla < 5.5
+    spec = spec_from_dict({**tiny_doc, "baselines": {"methods": ["vanilla_cadm"]}})
+    cadm = spec.model_stage("train:vanilla_cadm")
+    future = cadm.model.future_length
+
+    class NoHook:  # a plug-in written before step_macs: restore only
+        code, restore = "plugin", get_method("vanilla_cadm").restore
+
+    plugin = step_macs(type(cadm)(NoHook(), cadm.model, cadm.train), spec.family)  # type: ignore[arg-type]
+    model = NoHook.restore(4, 2, True, cadm.model.to_dict())
+    assert plugin == cadm.train.batch_size * weight_macs(model)
+    assert step_macs(cadm, spec.family) > plugin * future / 2  # M future steps, not one

@@ -3,8 +3,9 @@
 Every committed artifact records its stage's wall and CPU seconds in its manifest (``timing``).
 A stage's cost is modelled as ``work × seconds-per-work``, where *work* is a proxy that grows
 linearly with the stage's budget (:func:`work_of`: environment steps for behavior and collect,
-gradient steps × batch rows × decoder width² for training, × batch rows alone for a baseline
-with networks of its own, model rows planned for evaluate, …) and *seconds-per-work* is
+gradient steps × the method's multiply-accumulates per step for training (:func:`step_macs`:
+its networks, batch, context length, contexts, ensemble size, future steps), model rows
+planned for evaluate, …) and *seconds-per-work* is
 learned from the lake per stage, and per method for training (:func:`rate_key`): the median
 over committed artifacts of the same key and family, else of the same key, else
 :data:`DEFAULT_RATES`, measured on the
@@ -24,8 +25,9 @@ import statistics
 from dataclasses import dataclass
 
 from pldmm.engine.cache import OMRL_CODES
-from pldmm.engine.spec import PipelineSpec
+from pldmm.engine.spec import ModelStage, PipelineSpec
 from pldmm_offline.families import get_family
+from pldmm_offline.model import weight_macs
 
 # CPU seconds (one thread) per unit of work on the reference machine (2 cores, torch 2.13 CPU),
 # used only while the lake holds no timed artifact of the stage. Each is derived from a
@@ -34,8 +36,12 @@ from pldmm_offline.families import get_family
 DEFAULT_RATES = {
     "behavior": 2.1e-3,  # SB3 per env step: DQN 120k steps in 253 s (bench behavior)
     "collect": 1.2e-4,  # per env step: 8193 collect steps/s (bench collect, HalfCheetah)
-    "train": 3.5e-9,  # per step × batch row × width²: HalfCheetah Table 7, 2e5 steps in ~2 h
-    "oracle": 1.7e-9,  # the oracle decodes once per target: 2737 s for the same budget
+    # training, per multiply-accumulate of a step's forward pass (step_macs): PLDMM's steps
+    # on CartPole(force) and HalfCheetah(mass) at Table 7's models, 1.9e-10 (0.0240 s a step
+    # of 1.26e8 MACs) and 1.55e-10 (0.0429 s, 2.76e8; `bench methods`, session 10); the
+    # oracle's on HalfCheetah, 2737 s for 2e5 steps of 6.6e7
+    "train": 1.7e-10,
+    "oracle": 2.1e-10,
     "adapt": 0.3,  # per test task
     # per member row × decoder depth × width² (evaluate_parts): CEM 0.76 CPU-s per action
     # (halfcheetah_mass, 150k member rows × 4 × 200²: 3.2e-11) and random shooting 0.77
@@ -52,28 +58,52 @@ DEFAULT_RATES = {
     # MerPO: 0.19 meta steps per CPU-s on the same data (each runs 10 RAC steps on every task;
     # bench omrl --method merpo --steps 5); its model and BC pretraining are not counted
     "merpo": 1.0e-3,
-    # the baselines whose networks are their own, not the [model] decoder: per training step ×
-    # batch row, their CPU-s per step at batch 256 on CartPole(force) (HalfCheetah(mass) within
-    # 10 %; PerSim's 2.5×, still a thirtieth of PE-TS's), from `pldmm bench methods
-    # pipelines/claims/cartpole_force.toml --set 'baselines.methods=[...]'` (docs/benchmarks.md,
-    # "The methods' training steps side by side"). CaDM's step is E networks × batch × its
-    # M = 10 future steps through two 4 × 200 MLPs.
-    "train:vanilla_cadm": 0.0855 / 256,
-    "train:pets_cadm": 0.425 / 256,
-    "train:persim": 0.0033 / 256,
-    "train:persim_m": 0.0035 / 256,
+    # the baselines, per MAC as "train": their CPU-s per step at batch 256 on CartPole(force)
+    # over their step_macs there (CaDM: E networks × batch × its M = 10 future steps through
+    # two 4 × 200 MLPs, 6.5e8 MACs Vanilla, 3.3e9 PE-TS; PerSim 7.9e6, elementwise-heavy),
+    # from `pldmm bench methods pipelines/claims/cartpole_force.toml --set
+    # 'baselines.methods=[...]'` (docs/benchmarks.md, "The methods' training steps side by
+    # side"); HalfCheetah(mass)'s are within 15 % (PerSim's 45 % lower)
+    "train:vanilla_cadm": 0.0855 / 6.49e8,
+    "train:pets_cadm": 0.425 / 3.26e9,
+    "train:persim": 0.0033 / 7.88e6,
+    "train:persim_m": 0.0035 / 7.88e6,
 }
-_CONTINUOUS: dict[str, bool] = {}
+_SPACES: dict[str, tuple[int, int, bool]] = {}
+_STEP_MACS: dict[tuple[str, str, str, str], float] = {}
+
+
+def _spaces(family: str) -> tuple[int, int, bool]:
+    """(S, A, discrete) of a family's nominal env: A is the number of actions if discrete."""
+    if family not in _SPACES:
+        fam = get_family(family)
+        env = fam.env(fam.nominal)
+        space, obs_shape = env.action_space, env.observation_space.shape or (0,)
+        discrete = hasattr(space, "n")
+        action_dim = int(getattr(space, "n", 0)) if discrete else int((space.shape or (0,))[0])
+        _SPACES[family] = (int(obs_shape[0]), action_dim, discrete)
+        env.close()
+    return _SPACES[family]
 
 
 def _continuous(family: str) -> bool:
     """Whether a family plans with CEM (its iterations multiply the planning cost)."""
-    if family not in _CONTINUOUS:
-        fam = get_family(family)
-        env = fam.env(fam.nominal)
-        _CONTINUOUS[family] = not hasattr(env.action_space, "n")
-        env.close()
-    return _CONTINUOUS[family]
+    return not _spaces(family)[2]
+
+
+def step_macs(run: ModelStage, family: str) -> float:
+    """The method's multiply-accumulates per training step (``TaskInference.step_macs``) on an
+    empty model of the run's configuration for the family's spaces; for a plug-in method
+    without that hook, every weight of its model once per batch row."""
+    config = run.model.to_dict()
+    key = (run.method.code, family, repr(sorted(config.items())), repr(run.train))
+    if key not in _STEP_MACS:
+        obs_dim, action_dim, discrete = _spaces(family)
+        model = run.method.restore(obs_dim, action_dim, discrete, config)
+        cost = getattr(run.method, "step_macs", None)
+        macs = cost(model, run.train) if cost is not None else None
+        _STEP_MACS[key] = float(run.train.batch_size * weight_macs(model) if macs is None else macs)
+    return _STEP_MACS[key]
 
 
 def _tasks(spec: PipelineSpec) -> tuple[int, int]:
@@ -103,10 +133,7 @@ def work_of(stage: str, spec: PipelineSpec) -> float:
     if base in ("train", "oracle"):
         run = spec.model_stage(stage)
         steps = run.method.steps(run.train)  # the supervised encoder's Eq. 3 steps included
-        width = getattr(run.model, "decoder_width", None)
-        if width is None:  # the method's own networks (CaDM, PerSim): its own rate, per row
-            return float(steps * run.train.batch_size)
-        return float(steps * run.train.batch_size * width * width)
+        return steps * step_macs(run, spec.family)
     if base == "adapt":
         return float(n_test)
     if stage == "evaluate":
@@ -230,8 +257,9 @@ def _base(stage: str) -> str:
 
 def rate_key(stage: str, spec: PipelineSpec) -> str:
     """What a rate is learned and looked up for: a model stage's method (``train:CODE``,
-    ``[model] encoder`` for ``train``; the methods' steps differ up to 60× in cost, `pldmm
-    bench methods`), else the stage's base (``adapt:CODE`` costs as ``adapt``)."""
+    ``[model] encoder`` for ``train``: their seconds per MAC differ up to 4×, PerSim's small
+    matrices and elementwise products the slowest, `pldmm bench methods`), else the stage's
+    base (``adapt:CODE`` costs as ``adapt``)."""
     base = _base(stage)
     if base == "train":
         return f"train:{spec.model_stage(stage).method.code}"
@@ -301,8 +329,8 @@ class RateBook:
     def rate(self, key: str, family: str) -> tuple[float, str]:
         """Seconds per work of ``key`` (:func:`rate_key`): the median of the lake's samples of
         it in ``family``, else in any family, else its default. A model stage's method with no
-        rate of its own (PLDMM's ablations, a plug-in), sized by the [model] decoder, then
-        takes the median of every such method's samples (PLDMM's runs dominate them)."""
+        rate of its own (PLDMM's ablations, a plug-in) then takes the median of every such
+        method's samples (PLDMM's runs dominate them)."""
         found = self._median({key}, family)
         if found is None and key in DEFAULT_RATES:
             return DEFAULT_RATES[key], "default"

@@ -63,6 +63,7 @@ from ..ensemble import (
     members_from_network,
     to_networks,
 )
+from ..model import weight_macs
 from ..presets import baseline_model
 from ..ranges import COUNT, NONNEGATIVE, RangedConfig
 from .protocol import OwnData, TaskInfo, TaskLabels, TaskSetting
@@ -497,6 +498,13 @@ class CaDMMethod:
 
     def steps(self, cfg: TrainConfig) -> int:
         return cfg.steps
+
+    def step_macs(self, model: CaDM, cfg: TrainConfig) -> float:
+        """Each of the E networks: a context per sample, then its M future steps through the
+        forward and the backward model."""
+        m = model.cfg.future_length
+        models = weight_macs(model.forward_model) + weight_macs(model.backward_model)
+        return float(cfg.batch_size * (m * models + weight_macs(model.encoder)))
 
     def loss(self, model: CaDM, batch: CaDMBatch, step: int, cfg: TrainConfig) -> CaDMLosses:
         return model.loss(batch)

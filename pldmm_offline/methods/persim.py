@@ -57,6 +57,7 @@ from ..ensemble import (
     members_from_network,
     to_networks,
 )
+from ..model import weight_macs
 from ..presets import baseline_model
 from ..ranges import COUNT, NONNEGATIVE, RangedConfig
 from .protocol import OwnData, TaskInfo, TaskLabels, TaskSetting
@@ -297,6 +298,12 @@ class PerSimMethod:
 
     def steps(self, cfg: TrainConfig) -> int:
         return cfg.steps
+
+    def step_macs(self, model: PerSim, cfg: TrainConfig) -> float:
+        """Each simulator's action and state factors on every sample (the agent factor is
+        looked up, and Φ u is elementwise: neither is a matmul)."""
+        factors = weight_macs(model.action_factor) + weight_macs(model.state_factor)
+        return float(cfg.batch_size * factors)
 
     def loss(self, model: PerSim, batch: PerSimBatch, step: int, cfg: TrainConfig) -> PerSimLosses:
         return model.loss(batch)

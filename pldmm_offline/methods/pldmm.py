@@ -17,7 +17,16 @@ from torch import nn
 from ..adaptation import Personalized, PersonalizedModel, context_rows
 from ..data import Transitions
 from ..device import device_of
-from ..model import Batch, ContextEncoder, Losses, MetaModel, MetaModelConfig, MLPContextEncoder
+from ..model import (
+    Batch,
+    ContextEncoder,
+    Losses,
+    MetaModel,
+    MetaModelConfig,
+    MLPContextEncoder,
+    context_macs,
+    weight_macs,
+)
 from ..training import ContextSampler, TrainConfig, build_model
 from .protocol import OwnData, TaskInfo, TaskLabels, TaskSetting
 
@@ -73,6 +82,18 @@ class MetaModelMethod:
 
     def steps(self, cfg: TrainConfig) -> int:
         return cfg.steps
+
+    def step_macs(self, model: MetaModel, cfg: TrainConfig) -> float:
+        """Algorithm 1's step: batch / T trajectories, each with N contexts encoded, and every
+        target decoded once per context; a method whose z is not read from contexts decodes
+        once (N = 1) and encodes nothing; the shared model sees each target once. (The
+        supervised encoder's Eq. 3 steps are counted as these: an upper bound.)"""
+        n = model.cfg.num_contexts if self.reads_context else 1
+        contexts = cfg.batch_size // cfg.transitions_per_trajectory * n
+        encode = contexts * context_macs(model.encoder, model.cfg) if self.reads_context else 0
+        shared = model.dynamics_model if model.reward_varies else model.reward_model
+        decode = cfg.batch_size * (n * weight_macs(model.decoder) + weight_macs(shared))
+        return float(encode + decode)
 
     def latents(self, model: MetaModel, batch: Batch) -> torch.Tensor:
         """z of each (trajectory, context) of a training batch, (B, N, Z)."""

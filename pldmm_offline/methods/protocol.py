@@ -21,6 +21,7 @@ An implementation answers, in pipeline order:
 * **what one training step sees and minimizes** (:meth:`~TaskInference.batches`,
   :meth:`~TaskInference.loss`): PLDMM's latents come from its encoder over N contexts,
   the one-hot code from the task index, the oracle's from the true parameters;
+* **what one training step costs** (:meth:`~TaskInference.step_macs`), for the sweep planner;
 * **how a test task is adapted from its trajectories** (:meth:`~TaskInference.adapt`,
   Algorithm 2 for PLDMM): the tensors that the adapt stage stores, and
   (:meth:`~TaskInference.personalize`) the personalized model that evaluate, the planners,
@@ -164,6 +165,14 @@ class TaskInference(Protocol[ModelT, ConfigT]):
 
     def steps(self, cfg: TrainConfig) -> int:
         """How many training steps the method runs (``cfg.steps`` for most)."""
+        ...
+
+    def step_macs(self, model: ModelT, cfg: TrainConfig) -> float:
+        """Multiply-accumulates of one training step's forward pass (rows through weights,
+        :func:`~pldmm_offline.model.weight_macs`): what ``sweep plan`` prices a training run
+        by, steps × this × the seconds per MAC it learned for the method. The backward pass
+        costs about twice the forward for every method, so the forward alone ranks them. A
+        plug-in without it is priced by steps × batch rows."""
         ...
 
     def loss(self, model: ModelT, batch: Any, step: int, cfg: TrainConfig) -> LossTerms:
