@@ -20,6 +20,7 @@ which it used.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import statistics
 from dataclasses import dataclass
@@ -96,7 +97,8 @@ def step_macs(run: ModelStage, family: str) -> float:
     empty model of the run's configuration for the family's spaces; for a plug-in method
     without that hook, every weight of its model once per batch row."""
     config = run.model.to_dict()
-    key = (run.method.code, family, repr(sorted(config.items())), repr(run.train))
+    train = dataclasses.replace(run.train, seed=0, steps=1)  # seeds share one count
+    key = (run.method.code, family, repr(sorted(config.items())), repr(train))
     if key not in _STEP_MACS:
         obs_dim, action_dim, discrete = _spaces(family)
         model = run.method.restore(obs_dim, action_dim, discrete, config)
