@@ -126,6 +126,8 @@ def _plan_doc(
         # what the cached units' manifests say they took (a resumed unit: after its resume)
         "spent_cpu_seconds": round(spent, 1),
         "spent_units": {"timed": timed, "resumed": resumed},
+        # the seconds per work each stage's timed units show (what the estimates used)
+        "rates": rates.learned(),
     }
 
 

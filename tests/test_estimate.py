@@ -74,6 +74,10 @@ def test_plan_reports_what_the_cached_units_took(tmp_path, tiny_doc):
     assert plan["spent_units"] == {"timed": len(manifests), "resumed": 0}
     recorded = sum(t.get("cpu_seconds") or t["seconds"] for t in timings)
     assert plan["spent_cpu_seconds"] == pytest.approx(recorded, abs=0.051)  # rounded to 0.1 s
+    # the rates it learned: one whole train unit, its seconds over its work
+    train = next(r for r in plan["rates"] if r["rate_key"] == "train:transformer")
+    assert train["units"] == 1 and train["min"] == train["median"] == train["max"] > 0
+    assert {r["rate_key"] for r in plan["rates"]} >= {"behavior", "collect", "adapt", "evaluate"}
     doc = json.loads(
         runner.invoke(app, ["sweep", "plan", str(path), *lake, "--by-method", "--json"]).stdout
     )

@@ -341,6 +341,25 @@ class RateBook:
             found = self._median(alike, family)
         return found or (DEFAULT_RATES.get(_base(key), 0.0), "default")
 
+    def learned(self) -> list[dict]:
+        """What the lake taught, per rate key and family: how many whole units, and the
+        median, lowest and highest seconds per work among them (a wide spread says the work
+        proxy misses something the stage's cost depends on)."""
+        groups: dict[tuple[str, str], list[float]] = {}
+        for key, family, rate in self.samples:
+            groups.setdefault((key, family), []).append(rate)
+        return [
+            {
+                "rate_key": key,
+                "family": family,
+                "units": len(rates),
+                "median": statistics.median(rates),
+                "min": min(rates),
+                "max": max(rates),
+            }
+            for (key, family), rates in sorted(groups.items())
+        ]
+
     def _median(self, keys: set[str], family: str) -> tuple[float, str] | None:
         same = [r for s, f, r in self.samples if s in keys and f == family]
         if same:
