@@ -174,6 +174,10 @@ def test_the_smoke_protocol_runs_publishes_and_is_decided_from_the_published_lak
     row = next(line for line in text.splitlines() if line.startswith("| C6 |"))
     assert re.search(r"\*\*(holds|fails|inconclusive|floor)\*\*", row), row
     assert "| 2 | 0, 1 |" in text  # two seeds behind the comparisons
+    # the latent probe beside the claims: PLDMM's and its MLP encoder's test latents
+    probe = text[text.index("## Where the latents place the test tasks") :]
+    assert re.search(r"^\| PLDMM \| 2 \(0, 1\) \| ", probe, re.M), probe
+    assert re.search(r"^\| PLDMM-MLP \| 2 \(0, 1\) \| ", probe, re.M), probe
     cells = len(load_sweep(sweep).cells)
     assert f"Progress: {cells} of {cells} cells complete" in text  # the whole smoke protocol
     from pldmm.engine.estimate import recorded_seconds

@@ -229,3 +229,34 @@ def test_a_malformed_artifact_is_skipped_with_one_line_and_text_is_never_mathtex
     assert res.exit_code == 0, res.output
     warnings = [line for line in res.stderr.splitlines() if line.startswith("warning:")]
     assert warnings == [f"warning: skipped evals/{ev.key}: malformed (KeyError: 'param')"]
+
+
+def test_the_latent_probe_reads_extrapolating_and_clipped_latents_apart():
+    """The probe of pldmm/report/latents.py: latents that move on with the parameter read
+    near each task's own parameter out of range; latents clipped to the training range read
+    near its edge; with fewer than two in-range parameters there is no probe."""
+    from pldmm.report.latents import LatentSet, probe_rows
+
+    rng = np.random.default_rng(0)
+    params = {"a": 3.0, "b": 7.0, "c": 10.0, "d": 13.0, "e": 18.0}
+    inside = frozenset({"b", "c", "d"})
+    direction = rng.normal(size=6)
+
+    def latents(f, seed):
+        labels = [t for t in params for _ in range(4)]
+        z = [(f(params[t]) * direction + 0.01 * rng.normal(size=6)).tolist() for t in labels]
+        where = ("family", "eps20")
+        ps = [params[t] for t in labels]
+        return LatentSet(f"s{seed}", z, labels, ps, "m", where, "", seed, inside)
+
+    linear = latents(lambda p: p, 0).probe()
+    clipped = latents(lambda p: min(max(p, 5.0), 15.0), 0).probe()
+    assert linear is not None and clipped is not None and linear.r2 > 0.99
+    assert linear.reading["a"] == pytest.approx(3.0, abs=0.2)
+    assert linear.reading["e"] == pytest.approx(18.0, abs=0.2)
+    assert clipped.reading["a"] == pytest.approx(5.0, abs=0.2)
+    assert clipped.reading["e"] == pytest.approx(15.0, abs=0.2)
+    one = LatentSet("x", [[0.0], [1.0]], ["b", "e"], [7.0, 18.0], in_range=frozenset({"b"}))
+    assert one.probe() is None
+    (row,) = probe_rows([latents(lambda p: p, 0), latents(lambda p: p, 1)])
+    assert row.seeds == (0, 1) and row.readings["e"][1] <= row.readings["e"][0]

@@ -39,6 +39,7 @@ from typing import cast
 from scipy import stats
 
 from pldmm.report import gather as rp
+from pldmm.report import latents as lt
 from pldmm_offline.methods.registry import PLDMM, methods
 
 DEFAULT = "prediction_error_reading"  # the verdict's reading of §5.3 (pldmm metrics' default)
@@ -360,7 +361,7 @@ def _latent_effects(found: Sequence[rp.Run]) -> dict[tuple, tuple[Comparison, ..
         if run.method != "pldmm" or run.variant or run.seed is None or run.adapt is None:
             continue
         where = (run.setting, run.data)
-        for ls in rp.latent_sets(None, [run]):
+        for ls in lt.latent_sets(None, [run]):
             n, tasks = len(ls.labels), len(set(ls.labels))
             if tasks > 1 and n > tasks:
                 chance = (n / tasks - 1) / (n - 1)

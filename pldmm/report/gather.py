@@ -49,7 +49,6 @@ from pldmm.engine.cache import OMRL_CODES
 from pldmm.engine.errors import PipelineError
 from pldmm.lake.errors import LakeError, MissingArtifactError
 from pldmm.lake.store import Artifact, Lake
-from pldmm.lake.tensors import load_pt
 from pldmm.lake.union import LakeSet
 from pldmm.report.metrics import artifact_readings, setting_of
 from pldmm_offline import paper
@@ -112,6 +111,8 @@ class Run:
     # ppo / combo (trained in this run's personalized models), and the offline meta-RL
     # baselines trained on the same data with the same seed (focal / macaw / merpo)
     policies: dict[str, Artifact] = field(default_factory=dict)
+    # the [baselines] methods' adapt artifacts this evaluate read, by code (adapt:CODE)
+    baseline_adapts: dict[str, Artifact] = field(default_factory=dict)
 
 
 def _variant(length: int | None, beta: float | None) -> str:
@@ -178,7 +179,13 @@ def _run(lake: Lake | LakeSet, art: Artifact, policies: dict[tuple, Artifact]) -
     collect_key = adapt.manifest["inputs"]["upstream"].get("collect") if adapt else None
     found |= {c: policies[c, collect_key, seed] for c in OMRL_CODES
               if (c, collect_key, seed) in policies}  # fmt: skip
-    return Run(art, setting, data, method, variant, length, beta, seed, train, adapt, found)
+    baselines = {}
+    for stage, key in art.manifest["inputs"]["upstream"].items():
+        base, _, code = stage.partition(":")
+        if base == "adapt" and code and (got := _get(lake, "adapted", key)) is not None:
+            baselines[code] = got
+    return Run(art, setting, data, method, variant, length, beta, seed, train, adapt, found,
+               baselines)  # fmt: skip
 
 
 def _dynamic_index(setting: str, param: float) -> int | None:
@@ -615,53 +622,3 @@ def provenance_line(run: Run) -> str:
                          (f", {cpu:.4g} CPU-s" if _finite(cpu) else "") +
                          (" (resumed)" if t.get("partial") else ""))  # fmt: skip
     return " · ".join(parts)
-
-
-# ----- latents ----------------------------------------------------------------------------
-@dataclass(frozen=True)
-class LatentSet:
-    """The fixed latents of one adapt artifact: one row per member, labelled by test task."""
-
-    run: str  # "setting / data / method [variant] seed"
-    z: list[list[float]]
-    labels: list[str]  # task id per row
-    params: list[float]  # the task's (first) parameter per row
-
-    def same_task_neighbour(self) -> float:
-        """Share of latents whose nearest other latent (Euclidean) is of the same task."""
-        import numpy as np
-
-        z = np.asarray(self.z, dtype=np.float64)
-        d = ((z[:, None, :] - z[None, :, :]) ** 2).sum(-1)
-        np.fill_diagonal(d, np.inf)
-        nearest = d.argmin(1)
-        labels = np.asarray(self.labels)
-        return float((labels[nearest] == labels).mean())
-
-
-def latent_sets(lake: Lake | LakeSet | None, found: list[Run]) -> list[LatentSet]:
-    """The latents each run's adapt artifact fixed (methods with a latent per member only)."""
-    import torch
-
-    out = []
-    for run in found:
-        if run.adapt is None or "latents.pt" not in run.adapt.manifest.get("files", {}):
-            continue
-        try:
-            saved = load_pt(run.adapt.file("latents.pt"))
-        except Exception:  # noqa: BLE001  (an artifact of another version: no figure)
-            continue
-        params = {r["task_id"]: float(r["param"]) for r in run.evaluate.metrics["results"]}
-        z, labels, ps = [], [], []
-        for tid, entry in saved.items():
-            lat = entry.get("z") if isinstance(entry, dict) else None
-            if not isinstance(lat, torch.Tensor) or lat.ndim != 2 or tid not in params:
-                continue
-            z += lat.double().tolist()
-            labels += [tid] * lat.shape[0]
-            ps += [params[tid]] * lat.shape[0]
-        if len(z) >= 4:
-            name = f"{run.setting} / {run.data} / {run.method}"
-            name += f" [{run.variant}]" if run.variant else ""
-            out.append(LatentSet(f"{name} seed {run.seed}", z, labels, ps))
-    return out

@@ -19,6 +19,7 @@ import html
 import math
 import time
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +30,7 @@ from pldmm.lake.store import Lake
 from pldmm.lake.union import LakeSet
 from pldmm.report import claims as cl
 from pldmm.report import gather as rp
+from pldmm.report import latents as lt
 from pldmm_offline import paper
 
 FIG_SIZE = (6.4, 4.0)  # inches; at DPI 100 a figure is 640 x 400 pixels
@@ -53,6 +55,7 @@ class Report:
     seconds: float
     provenance: dict[str, str] = dataclasses.field(default_factory=dict)  # evaluate key -> line
     skipped: list[str] = dataclasses.field(default_factory=list)  # malformed artifacts left out
+    probes: list[lt.ProbeRow] = dataclasses.field(default_factory=list)  # where latents sit
 
 
 # ----- figures ----------------------------------------------------------------------------
@@ -118,7 +121,7 @@ def error_vs_parameter(rows: list[dict], folder: Path) -> list[Figure]:
     return figures
 
 
-def latent_tsne(sets: list[rp.LatentSet], folder: Path) -> list[Figure]:
+def latent_tsne(sets: list[lt.LatentSet], folder: Path) -> list[Figure]:
     """Figs. 2b-c: t-SNE of the test tasks' fixed latents, coloured by the task parameter."""
     import numpy as np
     from sklearn.manifold import TSNE
@@ -276,6 +279,7 @@ def _cell_text(c: rp.Cell) -> str:
 def _markdown(rep: Report) -> str:
     lines = ["# PLDMM reproduction report", "", _summary_line(rep), ""]
     lines += _claims_markdown(rep.claims, level=2)
+    lines += _probes_markdown(rep.probes, level=2)
     for t in rep.tables:
         lines += ["", f"## Table {t.number}: {t.title}", ""]
         if not t.ran:
@@ -376,9 +380,14 @@ def _claims_markdown(claims: list[cl.ClaimResult], level: int) -> list[str]:
     return [*lines, ""]
 
 
-def claims_markdown(claims: list[cl.ClaimResult], progress: str | None = None) -> str:
-    """``DIR/claims.md``: the claims alone, deterministic (no times), for docs/claims.md;
-    ``progress``, a line on how much of the named runs the lake holds, under the heading."""
+def claims_markdown(
+    claims: list[cl.ClaimResult],
+    progress: str | None = None,
+    probes: Sequence[lt.ProbeRow] = (),
+) -> str:
+    """``DIR/claims.md``: the claims and the latent probe beside them, deterministic (no
+    times), for docs/claims.md; ``progress``, a line on how much of the named runs the lake
+    holds, under the heading."""
     head = [
         "# The paper's claims, decided",
         "",
@@ -389,7 +398,71 @@ def claims_markdown(claims: list[cl.ClaimResult], progress: str | None = None) -
         "",
         *([progress, ""] if progress else []),
     ]
-    return "\n".join(head + _claims_markdown(claims, level=2))
+    return "\n".join(head + _claims_markdown(claims, level=2) + _probes_markdown(probes, 2))
+
+
+PROBE_TEXT = (
+    "A diagnostic beside C3 and C7, not a claim (`pldmm/report/latents.py`): for each method "
+    "whose adapt stage fixes latents, each test task's *reading*, the parameter its latents sit "
+    "at along the main axis of the in-range test tasks' latents, fitted to their parameters by "
+    "least squares; mean [lowest, highest] over the seeds. In range the fit holds by "
+    "construction (R², its lowest over the seeds); out of range, latents that extrapolate read "
+    "near the task's own parameter and latents that stay inside what training showed read "
+    "near the training range's edge."
+)
+
+
+def _probe_tables(rows: Sequence[lt.ProbeRow]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """The probe's tables, one per (setting, data): title, header and rows of cells."""
+    tables = []
+    for where in dict.fromkeys(r.where for r in rows):
+        group = [r for r in rows if r.where == where]
+        first = group[0]
+        tasks = sorted(first.params, key=lambda t: first.params[t])
+        head = ["method", "seeds", "in-range R²"]
+        head += [f"{first.params[t]:g}" + ("" if t in first.in_range else " (out)") for t in tasks]
+        body = [
+            [
+                cl.NAMES.get(r.method, r.method) + (f" ({r.variant})" if r.variant else ""),
+                f"{len(r.seeds)} ({', '.join(map(str, r.seeds))})",
+                f"{r.r2:.3f}",
+                *(_reading(r.readings.get(t)) for t in tasks),
+            ]
+            for r in group
+        ]
+        tables.append((f"{where[0]} / {where[1]}", head, body))
+    return tables
+
+
+def _probes_markdown(rows: Sequence[lt.ProbeRow], level: int) -> list[str]:
+    if not rows:
+        return []
+    h = "#" * level
+    lines = ["", f"{h} Where the latents place the test tasks", "", PROBE_TEXT]
+    for title, head, body in _probe_tables(rows):
+        lines += ["", f"{h}# {title}", "", "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+        lines += ["| " + " | ".join(cells) + " |" for cells in body]
+    return [*lines, ""]
+
+
+def _probes_html(rows: Sequence[lt.ProbeRow]) -> list[str]:
+    if not rows:
+        return []
+    e = html.escape
+    parts = ["<h2>Where the latents place the test tasks</h2>", f"<p>{e(PROBE_TEXT)}</p>"]
+    for title, head, body in _probe_tables(rows):
+        parts.append(f"<h3>{e(title)}</h3><table class='claims'><tr>")
+        parts.append("".join(f"<th>{e(c)}</th>" for c in head) + "</tr>")
+        parts += ["<tr>" + "".join(f"<td>{e(c)}</td>" for c in cells) + "</tr>" for cells in body]
+        parts.append("</table>")
+    return parts
+
+
+def _reading(value: tuple[float, float, float] | None) -> str:
+    if value is None:
+        return "–"
+    mean, low, high = value
+    return f"{mean:.3g} [{low:.3g}, {high:.3g}]"
 
 
 def _claims_html(claims: list[cl.ClaimResult]) -> list[str]:
@@ -475,6 +548,7 @@ def _html(rep: Report) -> str:
              "<h1>PLDMM reproduction report</h1>",
              f"<p class='summary'>{e(_summary_line(rep))}</p>"]  # fmt: skip
     parts += _claims_html(rep.claims)
+    parts += _probes_html(rep.probes)
     for t in rep.tables:
         parts.append(f"<h2>Table {t.number}: {e(t.title)}</h2>")
         if not t.ran:
@@ -533,7 +607,7 @@ def build(
     figures_dir.mkdir(exist_ok=True)
     skipped: list[str] = []  # malformed artifacts, one line each (the report goes on)
     found, rows = rp.readable(rp.runs(lake, keys, skipped), skipped)
-    latents = rp.latent_sets(lake, found)
+    latents = lt.latent_sets(lake, found)
     tables = rp.paper_tables(lake, rows, datasets)
     figures = [
         *error_vs_parameter(rows, figures_dir),
@@ -544,12 +618,15 @@ def build(
     ]
     _parquet(rows, out / "results.parquet")
     decided = cl.decide(rows, found)
+    probes = lt.probe_rows(lt.latent_sets(lake, found, baselines=True))
     prov = {run.evaluate.key: rp.provenance_line(run) for run in found}
-    rep = Report(out, tables, decided, rp.summary(tables), figures, len(rows), 0.0, prov, skipped)
+    rep = Report(
+        out, tables, decided, rp.summary(tables), figures, len(rows), 0.0, prov, skipped, probes
+    )
     rep = Report(**{**rep.__dict__, "seconds": time.perf_counter() - t0})
     if "md" in formats:
         (out / "report.md").write_text(_markdown(rep))
-        (out / "claims.md").write_text(claims_markdown(decided, progress))
+        (out / "claims.md").write_text(claims_markdown(decided, progress, probes))
     if "html" in formats:
         (out / "index.html").write_text(_html(rep))
     return rep
