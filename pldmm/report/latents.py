@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import statistics
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from pldmm.lake.store import Artifact, Lake
@@ -83,21 +83,21 @@ class LatentSet:
         return Probe(r2, {t: float(read[labels == t].mean()) for t in sorted(set(self.labels))})
 
 
-def latent_sets(
-    lake: Lake | LakeSet | None, found: Sequence[Run], baselines: bool = False
-) -> list[LatentSet]:
-    """The latents each run's adapt artifact fixed (methods with a latent per member only);
-    with ``baselines``, also those of the [baselines] methods' adapt artifacts it read (PLDMM's
+def latent_sets(lake: Lake | LakeSet | None, found: Sequence[Run]) -> list[LatentSet]:
+    """The latents each run's adapt artifact fixed (methods with a latent per member only)."""
+    return _sets((run, run.method, run.adapt) for run in found)
+
+
+def baseline_latent_sets(found: Sequence[Run]) -> list[LatentSet]:
+    """The latents of the [baselines] methods' adapt artifacts each run read (PLDMM's
     ablations keep theirs; CaDM and PerSim store none)."""
-    out = []
-    for run in found:
-        adapts = [(run.method, run.adapt)]
-        adapts += list(run.baseline_adapts.items()) if baselines else []
-        for method, adapt in adapts:
-            got = _latent_set(run, method, adapt)
-            if got is not None:
-                out.append(got)
-    return out
+    return _sets((run, code, adapt) for run in found for code, adapt in run.baseline_adapts.items())
+
+
+def _sets(adapts: Iterable[tuple[Run, str, Artifact | None]]) -> list[LatentSet]:
+    return [
+        got for run, method, adapt in adapts if (got := _latent_set(run, method, adapt)) is not None
+    ]
 
 
 def _latent_set(run: Run, method: str, adapt: Artifact | None) -> LatentSet | None:

@@ -618,7 +618,7 @@ def build(
     ]
     _parquet(rows, out / "results.parquet")
     decided = cl.decide(rows, found)
-    probes = lt.probe_rows(lt.latent_sets(lake, found, baselines=True))
+    probes = lt.probe_rows(latents + lt.baseline_latent_sets(found))
     prov = {run.evaluate.key: rp.provenance_line(run) for run in found}
     rep = Report(
         out, tables, decided, rp.summary(tables), figures, len(rows), 0.0, prov, skipped, probes
