@@ -172,7 +172,7 @@ class TaskInference(Protocol[ModelT, ConfigT]):
         :func:`~pldmm_offline.model.weight_macs`): what ``sweep plan`` prices a training run
         by, steps × this × the seconds per MAC it learned for the method. The backward pass
         costs about twice the forward for every method, so the forward alone ranks them. A
-        plug-in without it is priced by steps × batch rows."""
+        plug-in without it is priced as every weight of its model once per batch row."""
         ...
 
     def loss(self, model: ModelT, batch: Any, step: int, cfg: TrainConfig) -> LossTerms:
