@@ -195,6 +195,21 @@ def bench_behavior(
     print_json(result) if as_json else print_metrics(f"bench {result['setting']}", result)
 
 
+def _table_spec(setting: str, pipeline: Path | None, sets: list[str] | None, table: str):
+    """The spec a policy benchmark reads its ``[table]`` from, and its family: the pipeline file
+    with ``--set`` applied, else SETTING's paper preset with that table at its defaults."""
+    from pldmm.engine.spec import load_spec, spec_from_dict
+
+    if pipeline is not None:
+        spec = load_spec(pipeline, sets or [])
+    else:
+        doc = {"pipeline": {"family": setting, "preset": setting}, table: {}}
+        spec = spec_from_dict(doc, sets or [])
+    if getattr(spec, table) is None:
+        raise PipelineError(f"{pipeline} has no [{table}] table")
+    return spec, spec.family
+
+
 @bench_app.command("combo")
 @guarded
 def bench_combo(
@@ -203,22 +218,40 @@ def bench_combo(
     rollout_batch: Annotated[
         int, typer.Option(help="Start states of the timed rollout round (COMBO's: 50000).")
     ] = 50_000,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override combo.k=v or model.k=v (repeatable)."),
+    ] = None,
+    pipeline: Annotated[
+        Path | None,
+        typer.Option(
+            "--pipeline",
+            help="Take [combo] and the model from this pipeline file; its family replaces "
+            "--setting.",
+        ),
+    ] = None,
     device: DeviceOpt = "cpu",
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
-    """COMBO gradient updates per second at its defaults, their GFLOP/s and fraction of this
-    machine's fp32 matmul rate (measured in the same run), one round of model rollouts timed
-    and counted the same way, and the top ops of a profile."""
+    """COMBO gradient updates per second at its defaults (or a pipeline's [combo]), their
+    GFLOP/s and fraction of this machine's fp32 matmul rate (measured in the same run), one
+    round of model rollouts timed and counted the same way, and the top ops of a profile."""
     where = bench_device(device)
     if updates < 1 or rollout_batch < 1:
         raise PipelineError("--updates and --rollout-batch must be at least 1")
+    spec, setting = _table_spec(setting, pipeline, set_, "combo")
     obs_dim, action_dim = _continuous_shapes(setting, "bench combo")
-    model = paper_model(setting)
     result = {
         "setting": setting,
         "load_1min": os.getloadavg()[0],
         **combo_benchmark(
-            obs_dim, action_dim, model, updates, rollout_batch=rollout_batch, device=where
+            obs_dim,
+            action_dim,
+            spec.model,
+            updates,
+            rollout_batch=rollout_batch,
+            device=where,
+            cfg=spec.combo,
         ),
     }
     if as_json:
@@ -296,21 +329,36 @@ def bench_omrl(
         str, typer.Option(help="An offline meta-RL baseline: focal | macaw | merpo.")
     ] = "focal",
     steps: Annotated[int, typer.Option(help="Timed meta-training steps.")] = 50,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override METHOD.k=v, e.g. merpo.hidden=64 (repeatable)."),
+    ] = None,
+    pipeline: Annotated[
+        Path | None,
+        typer.Option(
+            "--pipeline",
+            help="Take METHOD's table from this pipeline file; its family replaces --setting.",
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
-    """An offline meta-RL baseline's meta-training steps per CPU second and per wall second at
-    its defaults, on random data of SETTING's shapes (one batch per training task)."""
+    """An offline meta-RL baseline's meta-training steps per CPU second and per wall second, the
+    CPU seconds of its pretraining and of one test task's adaptation, and a step's share of the
+    rollout rounds (MerPO), at its defaults or a pipeline's table, on random data of SETTING's
+    shapes (one batch per training task)."""
     from pldmm_offline.omrl.registry import methods
 
     if method not in methods():
         raise PipelineError(f"--method {method!r}: use one of {', '.join(methods())}")
     if steps < 1:
         raise PipelineError("--steps must be at least 1")
+    spec, setting = _table_spec(setting, pipeline, set_, method)
+    cfg = getattr(spec, method)
     _continuous_shapes(setting, f"bench omrl {method}")
     result = {
         "setting": setting,
         "load_1min": os.getloadavg()[0],
-        **omrl_benchmark(get_family(setting), method, steps),
+        **omrl_benchmark(get_family(setting), method, cfg, steps),
     }
     print_json(result) if as_json else print_metrics(f"bench omrl {setting}", result)
 

@@ -9,7 +9,13 @@ from test_sweep import write_sweep
 from typer.testing import CliRunner
 
 from pldmm.cli.app import app
-from pldmm.engine.estimate import DEFAULT_RATES, evaluate_parts, method_of, work_of
+from pldmm.engine.estimate import (
+    DEFAULT_RATES,
+    MERPO_MODEL_STEP,
+    evaluate_parts,
+    method_of,
+    work_of,
+)
 from pldmm.engine.spec import spec_from_dict
 
 runner = CliRunner()
@@ -87,7 +93,7 @@ def test_plan_reports_what_the_cached_units_took(tmp_path, tiny_doc):
 
 
 def test_policy_stages_are_sized_by_their_networks_and_replay_data_by_its_training(tiny_doc):
-    from pldmm.engine.estimate import FIXED_SHARE
+    from pldmm.engine.estimate import FIXED_SHARES
 
     doc = {**tiny_doc, "pipeline": {**tiny_doc["pipeline"], "family": "point_robot"}}
     doc["evaluate"] = {"prediction_repeats": 1, "mpc_episodes": 0}
@@ -96,12 +102,34 @@ def test_policy_stages_are_sized_by_their_networks_and_replay_data_by_its_traini
     assert default == 20 * 10  # test tasks x steps at the default networks: the rate's unit
     doc["combo"] = {"steps": 10, "hidden": 64, "layers": 2}
     small = work_of("combo", spec_from_dict(doc))
-    assert small == pytest.approx(default * (FIXED_SHARE + (1 - FIXED_SHARE) / 24))
+    share = FIXED_SHARES["combo"]
+    assert small == pytest.approx(default * (share + (1 - share) / 24))
     doc["collect"] = {**doc["collect"], "mode": "replay"}
     replay, mixed = spec_from_dict(doc), spec_from_dict({**doc, "collect": tiny_doc["collect"]})
     ppo_steps = 40 * replay.behavior.timesteps  # a policy trained on each of the 40 tasks
     extra = work_of("collect", replay) - work_of("collect", mixed)
     assert extra * DEFAULT_RATES["collect"] == pytest.approx(ppo_steps * DEFAULT_RATES["behavior"])
+
+
+def test_merpo_is_priced_with_its_test_time_rac_and_its_model(tiny_doc):
+    """MerPO's work counts its meta-training's RAC steps on every training task, the test-time
+    RAC of each curve point on every test task, and the meta-model's pretraining, which does
+    not shrink with the policy networks (session 12: the plan had counted the first alone)."""
+    doc = {**tiny_doc, "pipeline": {**tiny_doc["pipeline"], "family": "point_robot"}}
+    doc["evaluate"] = {"prediction_repeats": 1, "mpc_episodes": 0}
+
+    def work(**merpo) -> float:
+        return work_of("merpo", spec_from_dict({**doc, "merpo": merpo}))
+
+    base = {"steps": 100, "eval_every": 100, "adapt_steps": 10, "model_steps": 50}
+    point = work(**{**base, "eval_every": 50}) - work(**base)  # a third point: 0, 50, 100
+    assert point == pytest.approx(20 * 10 * 256)  # test tasks x adapt steps x rows
+    step = work(**{**base, "steps": 101, "eval_every": 101}) - work(**{**base, "eval_every": 101})
+    assert step == pytest.approx(20 * 256)  # one RAC step on each of the 20 training tasks
+    for size in ({}, {"hidden": 64, "layers": 2}):
+        model = work(**base, **size) - work(**{**base, "model_steps": 1}, **size)
+        assert model == pytest.approx(49 * MERPO_MODEL_STEP)  # the policy's size aside
+    assert work(**base, hidden=64, layers=2) < work(**base) / 5
 
 
 def test_each_model_stage_is_priced_by_its_own_method(tiny_doc):

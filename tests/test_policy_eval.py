@@ -204,6 +204,11 @@ def test_bench_policy_eval_and_combo_report_their_rates():
     assert doc["gflops"] == pytest.approx(doc["updates_per_s"] * doc["gflop_per_update"])
     assert doc["peak_fraction"] == pytest.approx(doc["gflops"] / doc["matmul_gflops"])
     assert doc["seconds_per_update_with_rollouts"] > 1 / doc["updates_per_s"]
+    # a pipeline's [combo] is what is benchmarked, with --set on top of it
+    claims = ["--pipeline", "pipelines/claims/point_robot.toml", "--set", "combo.layers=3"]
+    r = runner.invoke(app, [*combo, *claims, "--rollout-batch", "64", "--json"])
+    assert r.exit_code == 0, r.output
+    assert (json.loads(r.stdout)["hidden"], json.loads(r.stdout)["layers"]) == (64, 3)
 
 
 def test_bench_ppo_and_omrl_report_steps_per_cpu_second():
@@ -226,6 +231,20 @@ def test_bench_ppo_and_omrl_report_steps_per_cpu_second():
         assert json.loads(r.stdout)["steps_per_cpu_s"] > 0
     r = runner.invoke(app, [*args, "--method", "merpo-not-yet"])
     assert r.exit_code == 2 and "--method" in r.stderr
+    # MerPO at a pipeline's table: its first step holds a rollout round, timed apart from the
+    # later steps and charged to a step by its share (one round every rollout_every steps)
+    small = ["merpo.rollout_batch=200", "merpo.model_hidden=16", "merpo.latent_steps=1"]
+    claims = ["--pipeline", "pipelines/claims/point_robot.toml", "--method", "merpo"]
+    r = runner.invoke(app, [*args, *claims, *(f"--set={s}" for s in small)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert (doc["hidden"], doc["layers"], doc["steps"]) == (64, 2, 2)  # the file's networks
+    per_step = 1 / doc["steps_per_cpu_s"]
+    share = max(doc["first_step_cpu_s"] - per_step, 0.0) / 250  # MerPO's rollout_every
+    assert doc["cpu_s_per_step_with_rollouts"] == pytest.approx(per_step + share)
+    assert doc["pretrain_cpu_s"] > 0 and doc["adapt_cpu_s"] > 0
+    r = runner.invoke(app, [*args, "--method", "merpo", "--set", "merpo.hiden=64"])
+    assert r.exit_code == 2 and "hiden" in r.stderr
 
 
 def test_a_killed_ppo_stage_resumes_at_the_first_untrained_run(tmp_path, tiny_doc):

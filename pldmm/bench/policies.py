@@ -167,10 +167,12 @@ def combo_benchmark(
     seed: int = 0,
     rollout_batch: int = 50_000,
     device: torch.device | str = "cpu",
+    cfg: Any = None,
 ) -> dict[str, Any]:
-    """COMBO gradient updates per second (batch 256, 3x256 critics and actor, the defaults)
-    over an untrained personalized model of the given shapes (K = 5 members), on ``device``,
-    where the time goes, and how far from this machine's floor that is.
+    """COMBO gradient updates per second at ``cfg`` (a :class:`COMBOConfig`; default: its
+    defaults, batch 256, 3x256 critics and actor) over an untrained personalized model of the
+    given shapes (K = 5 members), on ``device``, where the time goes, and how far from this
+    machine's floor that is.
 
     FLOPs are counted by torch's ``FlopCounterMode`` (matmuls only, forward and backward):
     one gradient update (critics with the conservative term's importance-sampled actions,
@@ -188,7 +190,8 @@ def combo_benchmark(
     from pldmm_offline.combo import COMBOConfig
 
     # time the gradient updates alone; the rollout round once, by itself
-    cfg = COMBOConfig(seed=seed, rollout_every=10**9, rollout_batch=rollout_batch)
+    default = COMBOConfig() if cfg is None else cfg
+    cfg = dataclasses.replace(default, seed=seed, rollout_every=10**9, rollout_batch=rollout_batch)
     combo = _untrained_combo(obs_dim, action_dim, model_cfg, cfg, 5000, device=device)
     synchronize(device)
 
@@ -220,7 +223,6 @@ def combo_benchmark(
     rollout_peak = matmul_flops_per_second(
         cfg.rollout_batch * 5, model_cfg.decoder_width, 10, device=device
     )
-    default = COMBOConfig()
     per_update_s = (
         1 / rate + rollout_s * default.rollout_batch / rollout_batch / default.rollout_every
     )
@@ -240,7 +242,7 @@ def combo_benchmark(
         "rollout_peak_fraction": rollout_flops / rollout_s / rollout_peak,
         "rollout_matmul_gflops": rollout_peak / 1e9,
         "rollout_batch": rollout_batch,
-        # at COMBO's default rollout_batch and rollout_every (the round scaled linearly)
+        # at the config's rollout_batch and rollout_every (the round scaled linearly)
         "seconds_per_update_with_rollouts": per_update_s,
         "self_time_share_of_top_ops": top,
     }
@@ -360,40 +362,64 @@ def ppo_benchmark(family, model_cfg: MetaModelConfig, timesteps: int, members: i
     }
 
 
-def omrl_benchmark(family, code: str, steps: int, rows: int = 2000) -> dict[str, Any]:
-    """An offline meta-RL baseline's meta-training (``code``: FOCAL, MACAW, MerPO) at its
-    defaults on random data of the family's shapes, one batch per training task: its ``steps``
-    gradient steps in steps per CPU second and per wall second (what it trains before them,
-    FOCAL's encoder and MerPO's model and behaviour cloning, cut to as many steps and timed
-    apart)."""
+def omrl_benchmark(family, code: str, cfg: Any, steps: int, rows: int = 2000) -> dict[str, Any]:
+    """An offline meta-RL baseline (``code``: FOCAL, MACAW, MerPO) at ``cfg`` (its config
+    dataclass: the defaults, or a pipeline's table) on random data of the family's shapes, one
+    batch of ``rows`` per training task, in CPU seconds of each part of its run:
+
+    * ``pretrain_cpu_s``: what it trains before meta-training (FOCAL's encoder, MerPO's model,
+      its training tasks' latents and behaviour cloning), each step count cut to ``steps``;
+    * ``first_step_cpu_s``: the first meta-training step alone, which holds MerPO's first round
+      of model rollouts (RAC runs one every ``rollout_every`` steps);
+    * ``steps_per_cpu_s`` (and per wall second): the ``steps`` steps after it;
+    * ``cpu_s_per_step_with_rollouts`` (a config with ``rollout_every``): a step's cost with its
+      share of a rollout round (the first step's excess over a later one), what a long run pays;
+    * ``adapt_cpu_s``: the test-time adaptation of one task from ``rows // 10`` transitions
+      (FOCAL's encoding, MACAW's inner steps; MerPO's behaviour cloning and RAC, each cut to
+      ``steps`` steps, with RAC's first rollout round).
+
+    A short run's steps per CPU second would otherwise include MerPO's rollout round: with 5
+    steps, most of their time (session 12: 5.3 CPU-s a step at the defaults, where a later step
+    takes a fifth of it)."""
     from pldmm_offline.offpolicy import Batch
     from pldmm_offline.omrl.registry import methods
 
     obs_dim, space = box_shapes(family, f"bench omrl {code}")
     action_dim = int(space.shape[0])
-    cfg_cls, ctor = methods()[code]
-    # the timed steps; what a method trains before them (FOCAL's encoder, MerPO's model and
-    # behaviour cloning) cut to as many
-    fields = {"steps": steps, "encoder_steps": steps, "model_steps": steps, "bc_steps": steps}
-    known = {f.name for f in dataclasses.fields(cfg_cls)}
-    cfg = cfg_cls(**{k: v for k, v in fields.items() if k in known})
+    ctor = methods()[code][1]
+    cut = ("encoder_steps", "model_steps", "bc_steps", "adapt_steps")
+    known = {f.name for f in dataclasses.fields(cfg)}
+    cfg = dataclasses.replace(cfg, steps=steps + 1, **{k: steps for k in cut if k in known})
     g = torch.Generator().manual_seed(0)
-    train = []
-    for _ in family.train_tasks:
-        obs = torch.randn(rows, obs_dim, generator=g)
-        action = torch.rand(rows, action_dim, generator=g) * 2 - 1
-        nxt = obs + 0.01 * torch.randn(rows, obs_dim, generator=g)
-        train.append(Batch(obs, action, torch.randn(rows, generator=g), nxt, torch.zeros(rows)))
+
+    def task(n: int) -> Batch:
+        obs = torch.randn(n, obs_dim, generator=g)
+        action = torch.rand(n, action_dim, generator=g) * 2 - 1
+        nxt = obs + 0.01 * torch.randn(n, obs_dim, generator=g)
+        return Batch(obs, action, torch.randn(n, generator=g), nxt, torch.zeros(n))
+
+    train = [task(rows) for _ in family.train_tasks]
     method = ctor(train, cfg)
-    pre_cpu, pre_wall = cpu_and_wall(method.pretrain)
+    pre_cpu = cpu_and_wall(method.pretrain)[0]
+    first = cpu_and_wall(method.train_step)[0]
 
     def meta_train() -> None:
-        while method.step < steps:
+        while method.step < steps + 1:
             method.train_step()
 
     cpu, wall = cpu_and_wall(meta_train)
-    out = {"method": code, "train_tasks": len(train), "steps": steps}
+    context = task(max(rows // 10, 1))
+    adapt = cpu_and_wall(lambda: method.adapt(context))[0]
+    out: dict[str, Any] = {"method": code, "train_tasks": len(train), "steps": steps}
+    out |= {"hidden": cfg.hidden, "layers": cfg.layers, "batch_size": cfg.batch_size}
     out |= {"steps_per_cpu_s": steps / cpu, "steps_per_s": steps / wall}
+    out |= {"first_step_cpu_s": first}
+    if "rollout_every" in known:
+        per_step = cpu / steps
+        out["cpu_s_per_step_with_rollouts"] = (
+            per_step + max(first - per_step, 0.0) / cfg.rollout_every
+        )
     if known & {"encoder_steps", "model_steps", "bc_steps"}:
-        out |= {"pretrain_cpu_s": pre_cpu, "pretrain_s": pre_wall}
+        out["pretrain_cpu_s"] = pre_cpu
+    out["adapt_cpu_s"] = adapt
     return out

@@ -56,9 +56,12 @@ DEFAULT_RATES = {
     # tasks × 256 rows (bench omrl --method focal|macaw)
     "focal": 9.8e-5,
     "macaw": 1.2e-4,
-    # MerPO: 0.19 meta steps per CPU-s on the same data (each runs 10 RAC steps on every task;
-    # bench omrl --method merpo --steps 5); its model and BC pretraining are not counted
-    "merpo": 1.0e-3,
+    # MerPO, per RAC step × training task × batch row, with its share of the model rollouts
+    # (merpo_work prices its other parts in this unit): 7.9 CPU-s a step on Cheetah-Vel's 20
+    # tasks × 256 rows on session 12's machine (`bench omrl --method merpo --steps 20`), which
+    # ran FOCAL's and MACAW's steps 1.9-2.4× slower than session 8's, divided by 2.15. (It was
+    # 1.0e-3 from `--steps 5`, whose first step holds a rollout round of 100,000 start states)
+    "merpo": 7.2e-4,
     # the baselines, per MAC as "train": their CPU-s per step at batch 256 on CartPole(force)
     # over their step_macs there (CaDM: E networks × batch × its M = 10 future steps through
     # two 4 × 200 MLPs, 6.5e8 MACs Vanilla, 3.3e9 PE-TS; PerSim 7.9e6, elementwise-heavy),
@@ -143,26 +146,54 @@ def work_of(stage: str, spec: PipelineSpec) -> float:
     if stage == "ppo" and spec.ppo is not None:
         return float(n_test * spec.ppo.repeats * spec.ppo.timesteps)
     if stage == "combo" and spec.combo is not None:
-        return float(n_test * spec.combo.steps) * _policy_size(spec.combo)
+        return float(n_test * spec.combo.steps) * _policy_size("combo", spec.combo)
+    if stage == "merpo" and spec.merpo is not None:
+        return merpo_work(spec.merpo, n_train, n_test)
     if stage in OMRL_CODES and getattr(spec, stage) is not None:
         cfg = getattr(spec, stage)  # a step draws a batch from every training task
-        return float(cfg.steps * n_train * cfg.batch_size) * _policy_size(cfg)
+        return float(cfg.steps * n_train * cfg.batch_size) * _policy_size(stage, cfg)
     return 0.0
 
 
 # the policy networks' width² × depth at which the rates of combo, focal, macaw and merpo were
-# measured (their defaults: 256 wide, 3 layers), and the share of a step's cost at that size
-# that does not scale with it (sampling, the optimizer, Python)
+# measured (their defaults: 256 wide, 3 layers), and per stage the share of a step's cost at
+# that size that does not scale with it (sampling, the optimizer, Python, MerPO's model
+# rollouts): fitted between the defaults and the claims protocol's 64 × 2, measured side by
+# side on Point-Robot's shapes (session 12; docs/benchmarks.md, "The policy stages' steps at
+# two sizes")
 POLICY_SIZE = 256 * 256 * 3
-FIXED_SHARE = 0.07
+FIXED_SHARES = {"combo": 0.062, "focal": 0.040, "macaw": 0.21, "merpo": 0.057}
 
 
-def _policy_size(cfg) -> float:
-    """A policy stage's cost per step relative to the default networks': a fixed share plus
-    the rest scaled by width² × depth. The share is fitted between two measurements on
-    Point-Robot (docs/claims-protocol.md, C6): at 64 × 2 FOCAL ran 14× and COMBO 7× faster
-    per step than at 256 × 3; this predicts 9×. The defaults give 1 (their rates unchanged)."""
-    return FIXED_SHARE + (1 - FIXED_SHARE) * cfg.hidden * cfg.hidden * cfg.layers / POLICY_SIZE
+def _policy_size(stage: str, cfg) -> float:
+    """A policy stage's cost per step relative to its default networks': its fixed share plus
+    the rest scaled by width² × depth. The defaults give 1 (their rates unchanged)."""
+    share = FIXED_SHARES[stage]
+    return share + (1 - share) * cfg.hidden * cfg.hidden * cfg.layers / POLICY_SIZE
+
+
+# MerPO's meta-model step in its rate's unit (one training task's batch row through a RAC step,
+# with its share of the rollouts, at the default networks), at the model's defaults (5 members,
+# 200 × 3, 256 rows per task and member) on 20 training tasks: about 1.1 CPU-s a model step
+# (the pretraining of `bench omrl --setting point_robot --method merpo` at 20 and 60 steps)
+# over 7.3 CPU-s a RAC step of 20 × 256 rows, on one machine in one session (session 12)
+MERPO_MODEL_STEP = 775.0
+_MERPO_MODEL = 20 * 256 * 5 * 200 * 200 * 3
+
+
+def merpo_work(cfg, n_train: int, n_test: int) -> float:
+    """MerPO's run in its rate's unit: the RAC steps of meta-training (``steps``, each on every
+    training task), the test-time RAC of every curve point (``adapt_steps`` on each test task,
+    at step 0, every ``eval_every`` steps and the end), both scaled by the policy networks'
+    size, and the meta-model's pretraining (``model_steps``), scaled by the model's size and not
+    by the policy's. Left out, a few per cent at the claims protocol's sizes: behaviour cloning
+    (a fiftieth of a model step) and the latents' inference."""
+    points = 1 + cfg.steps // cfg.eval_every + bool(cfg.steps % cfg.eval_every)
+    rac_rows = cfg.batch_size * (cfg.steps * n_train + points * n_test * cfg.adapt_steps)
+    model = n_train * cfg.model_batch * cfg.members * cfg.model_hidden**2 * cfg.model_layers
+    return rac_rows * _policy_size("merpo", cfg) + cfg.model_steps * MERPO_MODEL_STEP * (
+        model / _MERPO_MODEL
+    )
 
 
 def evaluate_parts(spec: PipelineSpec) -> dict[str, float]:
