@@ -309,10 +309,14 @@ def _relative(a: float, b: float) -> float:
     return (a - b) / max(abs(b), 1.0)
 
 
-def decide(rows: list[dict], found: Sequence[rp.Run] = ()) -> list[ClaimResult]:
-    """Every claim of the protocol on every (setting, data) that the rows hold."""
+def decide(
+    rows: list[dict], found: Sequence[rp.Run] = (), latents: Sequence[lt.LatentSet] | None = None
+) -> list[ClaimResult]:
+    """Every claim of the protocol on every (setting, data) that the rows hold. ``latents``:
+    the runs' adapt latents (:func:`~pldmm.report.latents.latent_sets` of ``found``, which the
+    report has read already; read here when not given)."""
     values, flags = per_seed(rows)
-    latent = _latent_effects(found)
+    latent = _latent_effects(found, lt.latent_sets(None, found) if latents is None else latents)
     out = []
     for where in sorted(flags, key=lambda w: (w[0], str(w[1]))):
         d = _Decider(values, where, flags[where])
@@ -352,20 +356,25 @@ def decide(rows: list[dict], found: Sequence[rp.Run] = ()) -> list[ClaimResult]:
     # is not listed (its comparisons that ran nowhere stay listed beside those that ran)
 
 
-def _latent_effects(found: Sequence[rp.Run]) -> dict[tuple, tuple[Comparison, ...]]:
-    """C7 and C8 per (setting, data), from PLDMM's adapt artifacts at Table 7's L and β: one
-    value per seed (the first adapt artifact of that seed; every grid shares it)."""
+def _latent_effects(
+    found: Sequence[rp.Run], latents: Sequence[lt.LatentSet]
+) -> dict[tuple, tuple[Comparison, ...]]:
+    """C7 (from the latents) and C8 (from the adapt artifacts' diagnostic) per (setting, data),
+    PLDMM's own at Table 7's L and β: one value per seed (the first adapt artifact of that
+    seed; every grid shares it)."""
     c7: dict[tuple, dict[int, float]] = defaultdict(dict)
     c8: dict[tuple, dict[str, dict[int, float]]] = defaultdict(lambda: defaultdict(dict))
+    for ls in latents:
+        if ls.method != "pldmm" or ls.variant or ls.seed is None:
+            continue
+        n, tasks = len(ls.labels), len(set(ls.labels))
+        if tasks > 1 and n > tasks:
+            chance = (n / tasks - 1) / (n - 1)
+            c7[ls.where].setdefault(ls.seed, ls.same_task_neighbour() - chance)
     for run in found:
         if run.method != "pldmm" or run.variant or run.seed is None or run.adapt is None:
             continue
         where = (run.setting, run.data)
-        for ls in lt.latent_sets(None, [run]):
-            n, tasks = len(ls.labels), len(set(ls.labels))
-            if tasks > 1 and n > tasks:
-                chance = (n / tasks - 1) / (n - 1)
-                c7[where].setdefault(run.seed, ls.same_task_neighbour() - chance)
         diag = run.adapt.metrics.get("task_inference") or {}
         for group in GROUPS:
             rows = [r for r in (diag.get("tasks") or {}).values()

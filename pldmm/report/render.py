@@ -617,7 +617,7 @@ def build(
         *loss_curves(found, figures_dir),
     ]
     _parquet(rows, out / "results.parquet")
-    decided = cl.decide(rows, found)
+    decided = cl.decide(rows, found, latents)
     probes = lt.probe_rows(latents + lt.baseline_latent_sets(found))
     prov = {run.evaluate.key: rp.provenance_line(run) for run in found}
     rep = Report(
