@@ -128,6 +128,8 @@ def _plan_doc(
         "spent_units": {"timed": timed, "resumed": resumed},
         # the seconds per work each stage's timed units show (what the estimates used)
         "rates": rates.learned(),
+        # each whole unit forecast from the others, against what it took
+        "backtest": rates.backtest(),
     }
 
 
@@ -135,7 +137,16 @@ def _spent_line(doc: dict) -> str:
     timed, resumed = doc["spent_units"]["timed"], doc["spent_units"]["resumed"]
     line = f"spent so far: {_hms(doc['spent_cpu_seconds'])} of CPU time over {timed} timed units"
     partial = f" ({resumed} partial: resumed or fed by shelved units, only their own time)"
-    return line + (partial if resumed else "")
+    line += partial if resumed else ""
+    test = doc["backtest"]
+    if not test:
+        return line
+    units = sum(g["units"] for g in test)
+    predicted, recorded = (sum(g[k] for g in test) for k in ("predicted_s", "recorded_s"))
+    return (
+        f"{line}\nforecast of the {units} whole units, each from the others' rates: "
+        f"{_hms(predicted)}, against {_hms(recorded)} recorded (--json: backtest)"
+    )
 
 
 @sweep_app.command("plan")

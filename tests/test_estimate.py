@@ -90,6 +90,25 @@ def test_plan_reports_what_the_cached_units_took(tmp_path, tiny_doc):
     assert doc["spent_cpu_hours"] == round(plan["spent_cpu_seconds"] / 3600, 2)
     text = runner.invoke(app, ["sweep", "plan", str(path), *lake]).output
     assert f"over {len(manifests)} timed units" in text
+    # each whole unit forecast from the others: here each is the only one of its kind
+    assert sum(g["units"] for g in plan["backtest"]) == len(manifests)
+    assert all(g["defaults"] == g["units"] for g in plan["backtest"])
+    assert f"forecast of the {len(manifests)} whole units" in text
+
+
+def test_the_backtest_prices_each_unit_by_the_others():
+    """Leave one out: a unit's forecast is the median rate of the other units of its kind (in
+    its family), or the default for the first of its kind."""
+    from pldmm.engine.estimate import RateBook
+
+    whole = [("train:x", "f", s, 10.0) for s in (10.0, 20.0, 40.0)] + [("adapt", "f", 3.0, 2.0)]
+    book = RateBook([(k, f, s / w) for k, f, s, w in whole], whole=whole)
+    x, adapt = book.backtest()[1], book.backtest()[0]
+    # medians of the others' rates 2 and 4, 1 and 4, 1 and 2: forecasts 30, 25 and 15
+    assert (x["units"], x["defaults"], x["predicted_s"], x["recorded_s"]) == (3, 0, 70.0, 70.0)
+    assert x["ratio_range"] == [round(10 / 30, 3), round(40 / 15, 3)]
+    assert adapt["defaults"] == 1
+    assert adapt["predicted_s"] == pytest.approx(DEFAULT_RATES["adapt"] * 2.0, abs=0.05)
 
 
 def test_policy_stages_are_sized_by_their_networks_and_replay_data_by_its_training(tiny_doc):

@@ -323,13 +323,19 @@ class RateBook:
     """Seconds per unit of work, learned from the timings in a lake's manifests."""
 
     def __init__(
-        self, samples: list[tuple[str, str, float]], spent: tuple[float, int, int] = (0.0, 0, 0)
+        self,
+        samples: list[tuple[str, str, float]],
+        spent: tuple[float, int, int] = (0.0, 0, 0),
+        whole: list[tuple[str, str, float, float]] | None = None,
     ) -> None:
         # (rate_key, family, seconds per work)
         self.samples = samples
         # what the committed units took: (CPU seconds, units timed, of them resumed ones, whose
         # time is only the part after their resume)
         self.spent = spent
+        # the whole units the samples came from, in their order: (rate_key, family, seconds,
+        # work), for the backtest
+        self.whole = whole or []
 
     @classmethod
     def from_lake(
@@ -341,7 +347,7 @@ class RateBook:
         ``published``: a published lake read for the units the working lake lacks, so that a
         restored lake still counts the time of artifacts whose payload was not published
         (``--lean``, the size rule): their manifests travel even where their files do not."""
-        samples, spent, timed, resumed = [], 0.0, 0, 0
+        samples, whole, spent, timed, resumed = [], [], 0.0, 0, 0
         for key, (stage, kind, spec) in units.items():
             source = lake if lake.exists(kind, key) else published
             if source is None or not source.exists(kind, key):
@@ -357,7 +363,39 @@ class RateBook:
             work = work_of(stage, spec)
             if seconds and work > 0:
                 samples.append((rate_key(stage, spec), spec.family, float(seconds) / work))
-        return cls(samples, (spent, timed, resumed))
+                whole.append((rate_key(stage, spec), spec.family, float(seconds), work))
+        return cls(samples, (spent, timed, resumed), whole)
+
+    def backtest(self) -> list[dict]:
+        """How well the plan forecasts what it learned from: each whole unit priced by the
+        rates of all the others (leave one out) against what it took, per rate key and family
+        (``predicted_s`` and ``recorded_s`` summed over its units; ``ratio_range``: the lowest
+        and highest of a unit's recorded / predicted, since sums over units of equal work agree
+        by symmetry whatever the spread; ``defaults``: how many of them had no other unit to
+        learn from, the first of their kind, priced by :data:`DEFAULT_RATES` or the fallbacks
+        of :meth:`rate`)."""
+        groups: dict[tuple[str, str], dict] = {}
+        for i, (key, family, seconds, work) in enumerate(self.whole):
+            others = RateBook(self.samples[:i] + self.samples[i + 1 :])
+            rate, source = others.rate(key, family)
+            g = groups.setdefault(
+                (key, family),
+                {"rate_key": key, "family": family, "units": 0, "defaults": 0},
+            )
+            g["units"] += 1
+            g["defaults"] += source == "default"
+            g["predicted_s"] = g.get("predicted_s", 0.0) + rate * work
+            g["recorded_s"] = g.get("recorded_s", 0.0) + seconds
+            g.setdefault("ratios", []).append(seconds / (rate * work) if rate > 0 else math.inf)
+        return [
+            {
+                **{k: v for k, v in g.items() if k != "ratios"},
+                "predicted_s": round(g["predicted_s"], 1),
+                "recorded_s": round(g["recorded_s"], 1),
+                "ratio_range": [round(min(g["ratios"]), 3), round(max(g["ratios"]), 3)],
+            }
+            for _, g in sorted(groups.items())
+        ]
 
     def rate(self, key: str, family: str) -> tuple[float, str]:
         """Seconds per work of ``key`` (:func:`rate_key`): the median of the lake's samples of
