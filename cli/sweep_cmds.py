@@ -15,6 +15,7 @@ from pldmm.engine.errors import PipelineError
 from pldmm.engine.estimate import RateBook, cost_by_method, evaluate_parts
 from pldmm.engine.executors import make_executor
 from pldmm.engine.progress import Reporter
+from pldmm.engine.provenance import speed_probe
 from pldmm.engine.sweep import (
     FINISHED,
     NOT_NEEDED,
@@ -76,9 +77,10 @@ def _lake_uri(lake: str) -> str:
 
 
 def _rates(sweep: Sweep, lake, published: Lake | None = None) -> RateBook:
-    """The rates the lakes' timings teach for the units of ``sweep``."""
+    """The rates the lakes' timings teach for the units of ``sweep``, in this machine's
+    seconds (each unit scaled by the speed probe now over the one its stage recorded)."""
     specs = {k: (u.stage, u.kind, sweep.cells[u.cell].spec) for k, u in units_of(sweep).items()}
-    return RateBook.from_lake(lake, specs, published)
+    return RateBook.from_lake(lake, specs, published, probe=speed_probe())
 
 
 def _plan_doc(
@@ -130,6 +132,9 @@ def _plan_doc(
         "rates": rates.learned(),
         # each whole unit forecast from the others, against what it took
         "backtest": rates.backtest(),
+        # this machine's speed probe, which the rates' seconds were scaled to (their units'
+        # own probes over it, where they recorded one)
+        "probe_cpu_s": rates.probe,
     }
 
 

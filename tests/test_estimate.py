@@ -96,6 +96,55 @@ def test_plan_reports_what_the_cached_units_took(tmp_path, tiny_doc):
     assert f"forecast of the {len(manifests)} whole units" in text
 
 
+def test_recorded_seconds_are_scaled_to_this_machine_by_the_speed_probe():
+    """A unit timed where the probe took p seconds counts its seconds × p_now / p; a probe that
+    is missing or not a positive finite number (a manifest is untrusted) leaves them as they
+    are."""
+    from pldmm.engine.estimate import seconds_here
+    from pldmm.engine.provenance import speed_probe
+
+    assert seconds_here(100.0, {"probe_cpu_s": 0.02}, 0.04) == pytest.approx(200.0)
+    assert seconds_here(100.0, {"probe_cpu_s": 0.04}, 0.02) == pytest.approx(50.0)
+    for bad in (None, 0, -0.02, float("nan"), float("inf"), True, "0.02"):
+        assert seconds_here(100.0, {"probe_cpu_s": bad}, 0.04) == 100.0
+        assert seconds_here(100.0, {"probe_cpu_s": 0.02}, bad) == 100.0  # type: ignore[arg-type]
+    assert seconds_here(100.0, {}, 0.04) == 100.0
+    probe = speed_probe()
+    assert 0 < probe < 5  # CPU seconds of a fixed workload, one thread
+
+
+def test_a_stage_records_the_speed_probe_and_the_plan_scales_by_it(tmp_path, tiny_doc, monkeypatch):
+    """Stages long enough record the probe beside their timing; the rates learned from them
+    scale with this machine's probe (twice as slow here: twice the seconds)."""
+    import pldmm.stages
+    from pldmm.engine.estimate import RateBook
+    from pldmm.engine.progress import Reporter
+    from pldmm.engine.sweep import load_sweep, units_of
+    from pldmm.lake.store import Lake
+    from pldmm.stages import make_context, run_stage
+
+    spec = spec_from_dict(tiny_doc)
+    lake = Lake(tmp_path / "l")
+    run_stage(make_context(lake, spec, Reporter(enabled=False)), "behavior")  # 0.x CPU-s
+    monkeypatch.setattr(pldmm.stages, "PROBE_MIN_CPU_S", 0.0)  # the rest record it
+    for stage in ("collect", "train"):
+        run_stage(make_context(lake, spec, Reporter(enabled=False)), stage)
+    timings = {m.parent.parent.name: json.loads(m.read_text())["timing"]
+               for m in (tmp_path / "l").glob("*/*/_manifest.json")}  # fmt: skip
+    assert "probe_cpu_s" not in timings["policies"]  # under PROBE_MIN_CPU_S
+    assert timings["models"]["probe_cpu_s"] > 0 and timings["datasets"]["probe_cpu_s"] > 0
+    path = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0]\n")
+    sweep = load_sweep(path)
+    units = {k: (u.stage, u.kind, sweep.cells[u.cell].spec) for k, u in units_of(sweep).items()}
+    model = timings["models"]["probe_cpu_s"]
+    same, slower = (RateBook.from_lake(lake, units, probe=p * model) for p in (1.0, 2.0))
+    assert same.probe == model
+    rate = {k: r for k, _, r in same.samples}
+    assert {"behavior", "collect", "train:transformer"} <= set(rate)
+    for key, _, r in slower.samples:  # the behavior stage recorded no probe: unscaled
+        assert r == pytest.approx(rate[key] * (1.0 if key == "behavior" else 2.0), rel=1e-6)
+
+
 def test_the_backtest_prices_each_unit_by_the_others():
     """Leave one out: a unit's forecast is the median rate of the other units of its kind (in
     its family), or the default for the first of its kind."""

@@ -10,7 +10,8 @@ learned from the lake per stage, and per method for training (:func:`rate_key`):
 over committed artifacts of the same key and family, else of the same key, else
 :data:`DEFAULT_RATES`, measured on the
 reference machine (2 cores, CPU torch), in CPU seconds of one thread (a manifest's
-``cpu_seconds``, else its wall ``seconds``). A ``partial`` timing (a stage resumed from its
+``cpu_seconds``, else its wall ``seconds``; scaled to the planning machine by the speed probe
+where the unit recorded one, :func:`seconds_here`). A ``partial`` timing (a stage resumed from its
 scratch state, or fed by shelved units) is not a whole stage's and teaches no rate; artifacts
 from before that flag existed carry none, so a resumed one among them can still mislead (the
 CartPole paper run's train artifact holds 354 s for its last 20k of 2e5 steps). An estimate
@@ -319,6 +320,19 @@ def recorded_seconds(manifest: dict) -> float | None:
     return float(seconds) if math.isfinite(seconds) and seconds >= 0 else None
 
 
+def seconds_here(seconds: float, timing: dict, probe: float | None) -> float:
+    """A unit's recorded ``seconds`` as this machine would take them: scaled by ``probe``
+    (this machine's :func:`~pldmm.engine.provenance.speed_probe` now) over the probe its stage
+    recorded (``timing["probe_cpu_s"]``); unscaled where either is missing or not a positive
+    finite number (a manifest is untrusted input; units from before the probe existed, and
+    stages too short to take it, carry none)."""
+    then = timing.get("probe_cpu_s")
+    usable = [p for p in (probe, then) if isinstance(p, (int, float)) and not isinstance(p, bool)]
+    if len(usable) < 2 or not all(math.isfinite(p) and p > 0 for p in usable):
+        return seconds
+    return seconds * float(usable[0]) / float(usable[1])
+
+
 class RateBook:
     """Seconds per unit of work, learned from the timings in a lake's manifests."""
 
@@ -336,17 +350,25 @@ class RateBook:
         # the whole units the samples came from, in their order: (rate_key, family, seconds,
         # work), for the backtest
         self.whole = whole or []
+        self.probe: float | None = None  # the speed probe the seconds were scaled to, if any
 
     @classmethod
     def from_lake(
-        cls, lake, units: dict[str, tuple[str, str, PipelineSpec]], published=None
+        cls,
+        lake,
+        units: dict[str, tuple[str, str, PipelineSpec]],
+        published=None,
+        probe: float | None = None,
     ) -> RateBook:
         """Rates from the committed artifacts of ``units`` (key -> (stage, kind, spec)) that
         carry a timing (artifacts of other pipelines have no spec to size their work by).
 
         ``published``: a published lake read for the units the working lake lacks, so that a
         restored lake still counts the time of artifacts whose payload was not published
-        (``--lean``, the size rule): their manifests travel even where their files do not."""
+        (``--lean``, the size rule): their manifests travel even where their files do not.
+        ``probe``: this machine's speed probe; each unit's seconds are scaled to this machine
+        by it (:func:`seconds_here`) before they teach a rate (the spent time stays as
+        recorded)."""
         samples, whole, spent, timed, resumed = [], [], 0.0, 0, 0
         for key, (stage, kind, spec) in units.items():
             source = lake if lake.exists(kind, key) else published
@@ -362,9 +384,12 @@ class RateBook:
                 continue
             work = work_of(stage, spec)
             if seconds and work > 0:
-                samples.append((rate_key(stage, spec), spec.family, float(seconds) / work))
-                whole.append((rate_key(stage, spec), spec.family, float(seconds), work))
-        return cls(samples, (spent, timed, resumed), whole)
+                here = seconds_here(seconds, timing, probe)
+                samples.append((rate_key(stage, spec), spec.family, here / work))
+                whole.append((rate_key(stage, spec), spec.family, here, work))
+        book = cls(samples, (spent, timed, resumed), whole)
+        book.probe = probe
+        return book
 
     def backtest(self) -> list[dict]:
         """How well the plan forecasts what it learned from: each whole unit priced by the

@@ -16,7 +16,8 @@ agree on it):
   and OS. Never the host name, the user or a path.
 * ``started``: the UTC time the stage began (the manifest's ``created`` is when it committed).
 
-Wall and CPU seconds are the manifest's ``timing`` (``seconds``, ``cpu_seconds``). The module
+Wall and CPU seconds are the manifest's ``timing`` (``seconds``, ``cpu_seconds``, and for a
+stage of some length :func:`speed_probe`'s ``probe_cpu_s``). The module
 imports torch only when a block is made, so a sweep driver that records its command stays light.
 """
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import importlib.util
+import math
 import os
 import platform
 import shlex
@@ -139,6 +141,35 @@ def machine(device: Any = "cpu") -> dict:
     from pldmm_offline.device import describe
 
     return {**_machine_static(), **describe(device), "torch_threads": torch.get_num_threads()}
+
+
+def speed_probe() -> float:
+    """CPU seconds of a fixed fp32 workload on one thread, the fastest of three runs: a 4-layer,
+    256-wide tanh MLP's forward and backward pass over 256 rows (about 2e8 multiply-accumulates,
+    a few hundredths of a second). A stage records it beside its timing, and ``sweep plan``
+    scales each unit's recorded seconds by the probe now over the probe then
+    (:class:`pldmm.engine.estimate.RateBook`), so units timed on a machine twice as slow
+    forecast half their seconds here. It draws from its own generator, never torch's global
+    one, and leaves the thread count as it found it."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(256, 256, generator=g)
+        ws = [(torch.randn(256, 256, generator=g) / 16).requires_grad_() for _ in range(4)]
+        best = math.inf
+        for _ in range(3):
+            t0 = time.process_time()
+            h = x
+            for w in ws:
+                h = torch.tanh(h @ w)
+            h.sum().backward()  # type: ignore[no-untyped-call]
+            best = min(best, time.process_time() - t0)
+        return round(best, 6)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def provenance(device: Any, started: float, pipeline: str) -> dict:

@@ -30,7 +30,7 @@ from pldmm.engine.context import (
 )
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.progress import Reporter
-from pldmm.engine.provenance import provenance
+from pldmm.engine.provenance import provenance, speed_probe
 from pldmm.engine.spec import OPTIONAL_SECTIONS, PipelineSpec
 from pldmm.lake.publish import is_published
 from pldmm.lake.store import ArtifactWriter, Lake
@@ -51,6 +51,11 @@ __all__ = [  # the loaders that callers of the stages use too
     "make_context",
     "run_stage",
 ]
+
+# a stage that took at least this many CPU seconds records the machine's speed_probe() beside
+# its timing (a shorter one barely moves a forecast, and the suite's thousands of tiny stages
+# would pay its few hundredths of a second each)
+PROBE_MIN_CPU_S = 5.0
 
 
 STAGE_FUNCTIONS: dict[str, Callable[[StageContext, ArtifactWriter], None]] = {
@@ -137,6 +142,8 @@ def run_stage(ctx: StageContext, stage: str, force: bool = False) -> StageOutcom
                 # worker), else an upper bound. Kept with the timings: it varies run to run.
                 "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             }
+            if w.timing["cpu_seconds"] >= PROBE_MIN_CPU_S:  # how fast this machine ran then
+                w.timing["probe_cpu_s"] = speed_probe()
             w.provenance = provenance(ctx.device, started, ctx.spec.name)
     ctx.read.pop(f"{k.kind}/{k.key}", None)  # a forced redo replaced what was read before
     return StageOutcome(stage, k.key, False, time.perf_counter() - t0)
