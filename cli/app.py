@@ -1,8 +1,9 @@
 """The ``pldmm`` command line: parses, prints, exits. No logic beyond wiring.
 
 Exit codes: 0 success, 1 failure of the work, 2 bad usage or bad input (one clear line on
-stderr, nothing written to the lake). Subcommand groups live in ``lake_cmds`` and
-``bench_cmds``; shared options and error handling in ``common``.
+stderr, nothing written to the lake). Subcommand groups live in the ``*_cmds`` modules
+(``bench`` in ``bench_cmds``, ``bench_methods_cmds`` and ``bench_policy_cmds``); shared options
+and error handling in ``common``.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from pldmm_offline.methods.registry import get_method
 from . import (  # noqa: F401  (register the subcommand groups)
     bench_cmds,
     bench_methods_cmds,
+    bench_policy_cmds,
     lake_cmds,
     metrics_cmds,
     publish_cmds,
