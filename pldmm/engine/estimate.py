@@ -160,8 +160,8 @@ def work_of(stage: str, spec: PipelineSpec) -> float:
 # measured (their defaults: 256 wide, 3 layers), and per stage the share of a step's cost at
 # that size that does not scale with it (sampling, the optimizer, Python, MerPO's model
 # rollouts): fitted between the defaults and the claims protocol's 64 × 2, measured side by
-# side on Point-Robot's shapes (session 12; docs/benchmarks.md, "The policy stages' steps at
-# two sizes")
+# side on Point-Robot's shapes (session 12; docs/benchmarks.md, "The policy stages at two
+# sizes")
 POLICY_SIZE = 256 * 256 * 3
 FIXED_SHARES = {"combo": 0.062, "focal": 0.040, "macaw": 0.21, "merpo": 0.057}
 
