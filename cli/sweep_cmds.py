@@ -257,6 +257,18 @@ def _state_doc(sweep: Sweep, state: SweepState, finished: bool) -> dict:
     }
 
 
+def _other_driver(lake, name: str, record: str) -> str:
+    """The line a second driver of one sweep on one lake prints: what it shares, and with whom
+    (the record is untrusted input: its host and pid are shown cut short)."""
+    other = (lake.read_record(record) or {}).get("driver")
+    other = other if isinstance(other, dict) else {}
+    who = f"pid {str(other.get('pid', '?'))[:12]} on {str(other.get('host', '?'))[:64]}"
+    return (
+        f"another driver of sweep {name} is running on this lake ({who}): the two share its "
+        "units, each made once (a unit's lease), and `sweep status` shows whichever wrote last"
+    )
+
+
 @sweep_app.command("run")
 @guarded
 def run_cmd(
@@ -319,7 +331,9 @@ def run_cmd(
         the_lake.write_record(record, _state_doc(sweep, state, finished=False))
 
     try:  # the record's lease says to `sweep status` that this driver is alive
-        with the_lake.record_writer(record):
+        with the_lake.record_writer(record) as own:
+            if not own:
+                typer.echo(f"warning: {_other_driver(the_lake, sweep.name, record)}", err=True)
             state = run_sweep(sweep, the_lake, uri, ex, on_event, held)
     finally:
         ex.close()

@@ -220,16 +220,21 @@ def test_killed_driver_rerun_does_only_the_missing_work(tmp_path, tiny_doc):
     assert json.loads(status.stdout)["counts"]["done"] == 1
 
 
-def test_a_driver_killed_alone_takes_its_workers_with_it_and_status_says_so(tmp_path, tiny_doc):
-    """SIGKILL on the driver process only (not its group): its worker stops within seconds
-    instead of training on, unseen, for the rest of its unit (it holds no lease after), and
-    `sweep status` no longer reports the cell running (the record has no live driver)."""
-    path = write_sweep(
+def _long_training(tmp_path, tiny_doc) -> Path:
+    """A one-cell sweep whose training runs for minutes, checkpointing every 10 steps."""
+    return write_sweep(
         tmp_path,
         tiny_doc,
         "[axes]\nseed = [0]\n",
         extra="[base]\ntrain = {steps = 100000, batch_size = 32, checkpoint_every = 10}\n",
     )
+
+
+def test_a_driver_killed_alone_takes_its_workers_with_it_and_status_says_so(tmp_path, tiny_doc):
+    """SIGKILL on the driver process only (not its group): its worker stops within seconds
+    instead of training on, unseen, for the rest of its unit (it holds no lease after), and
+    `sweep status` no longer reports the cell running (the record has no live driver)."""
+    path = _long_training(tmp_path, tiny_doc)
     lake_dir = tmp_path / "lake"
     train = load_sweep(path).cells[0].keys["train"]
     proc = subprocess.Popen(
@@ -258,6 +263,32 @@ def test_a_driver_killed_alone_takes_its_workers_with_it_and_status_says_so(tmp_
     assert doc["counts"] == {"done": 0, "running": 0, "failed": 0, "pending": 1}
     assert doc["last_run"]["alive"] is False
     assert "no live driver" in doc["cells"][0]["reason"]
+
+
+def test_a_second_driver_of_one_sweep_on_one_lake_says_so(tmp_path, tiny_doc):
+    """Two drivers of one sweep on one lake share its units (each made once, by its lease); the
+    second says so on stderr, naming the first, before it starts."""
+    path = _long_training(tmp_path, tiny_doc)
+    lake_dir = tmp_path / "lake"
+    train = load_sweep(path).cells[0].keys["train"]
+    run = [*PLDMM, "sweep", "run", str(path), "--lake", str(lake_dir), "--quiet"]
+    first = subprocess.Popen(run, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    err = tmp_path / "second.err"
+    second = None
+    try:
+        work = lake_dir / "_work" / "models" / train.key
+        _wait_for(lambda: work.is_dir() and any(work.iterdir()))  # the first is training
+        with err.open("w") as sink:
+            second = subprocess.Popen(run, stdout=subprocess.DEVNULL, stderr=sink)
+        _wait_for(lambda: "warning: another driver" in err.read_text())
+        assert f"pid {first.pid} on " in err.read_text()
+    finally:
+        for proc in (second, first):
+            if proc is not None:
+                proc.kill()
+                proc.wait()
+    lake = open_lake(lake_dir)
+    _wait_for(lambda: not lake.leases.is_held("models", train.key), timeout=30)
 
 
 def test_plan_and_status_before_running(tmp_path, tiny_doc):
