@@ -20,7 +20,16 @@ from pldmm.engine.errors import PipelineError
 from pldmm_offline.families import get_family
 
 from .bench_cmds import DeviceOpt, SettingOpt, bench_device, continuous_shapes, paper_model
-from .common import bench_app, guarded, print_json, print_metrics
+from .common import SetOpt, bench_app, guarded, print_json, print_metrics
+
+# the pipeline file whose table a policy benchmark runs at (its defaults without one)
+TablePipelineOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--pipeline",
+        help="Benchmark at this pipeline file's table (and model); its family replaces --setting.",
+    ),
+]
 
 
 def _table_spec(setting: str, pipeline: Path | None, sets: list[str] | None, table: str):
@@ -46,18 +55,8 @@ def bench_combo(
     rollout_batch: Annotated[
         int, typer.Option(help="Start states of the timed rollout round (COMBO's: 50000).")
     ] = 50_000,
-    set_: Annotated[
-        list[str] | None,
-        typer.Option("--set", help="Override combo.k=v or model.k=v (repeatable)."),
-    ] = None,
-    pipeline: Annotated[
-        Path | None,
-        typer.Option(
-            "--pipeline",
-            help="Take [combo] and the model from this pipeline file; its family replaces "
-            "--setting.",
-        ),
-    ] = None,
+    set_: SetOpt = None,
+    pipeline: TablePipelineOpt = None,
     device: DeviceOpt = "cpu",
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
@@ -157,17 +156,8 @@ def bench_omrl(
         str, typer.Option(help="An offline meta-RL baseline: focal | macaw | merpo.")
     ] = "focal",
     steps: Annotated[int, typer.Option(help="Timed meta-training steps.")] = 50,
-    set_: Annotated[
-        list[str] | None,
-        typer.Option("--set", help="Override METHOD.k=v, e.g. merpo.hidden=64 (repeatable)."),
-    ] = None,
-    pipeline: Annotated[
-        Path | None,
-        typer.Option(
-            "--pipeline",
-            help="Take METHOD's table from this pipeline file; its family replaces --setting.",
-        ),
-    ] = None,
+    set_: SetOpt = None,
+    pipeline: TablePipelineOpt = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """An offline meta-RL baseline's meta-training steps per CPU second and per wall second, the
