@@ -17,6 +17,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from pldmm.engine import stopping
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import load_spec, named_file
@@ -29,6 +30,7 @@ from . import (  # noqa: F401  (register the subcommand groups)
     bench_cmds,
     bench_methods_cmds,
     bench_policy_cmds,
+    bench_sweep_cmds,
     lake_cmds,
     metrics_cmds,
     publish_cmds,
@@ -42,6 +44,7 @@ from .common import (
     PipelineError,
     QuietOpt,
     SetOpt,
+    StopAfterOpt,
     app,
     guarded,
     out,
@@ -113,6 +116,7 @@ def run(
             "files under DIR/<pipeline>/ (as [pipeline] tensorboard = DIR).",
         ),
     ] = None,
+    stop_after: StopAfterOpt = None,
 ) -> None:
     """Run every stage of PIPELINE in order, reusing cached artifacts. A missing stage whose
     every reader is cached does not run (not needed: a lake restored from a lean published
@@ -122,9 +126,10 @@ def run(
         spec = dataclasses.replace(spec, tensorboard=str(tensorboard))
     for s in force or []:
         check_stage(s)
-    result = run_pipeline(
-        spec, open_lake(lake), force or [], Reporter(enabled=not quiet), until=until
-    )
+    with stopping.on_request(stop_after):
+        result = run_pipeline(
+            spec, open_lake(lake), force or [], Reporter(enabled=not quiet), until=until
+        )
     if as_json:
         sys.stdout.write(json.dumps(result.to_json(), indent=2) + "\n")
     else:
@@ -139,8 +144,10 @@ def _stage_command(stage: str, doc: str):
         force: Annotated[bool, typer.Option("--force", help="Redo even if cached.")] = False,
         set_: SetOpt = None,
         quiet: QuietOpt = False,
+        stop_after: StopAfterOpt = None,
     ) -> None:
-        _run_stage_command(stage, pipeline, lake, force, set_, quiet)
+        with stopping.on_request(stop_after):
+            _run_stage_command(stage, pipeline, lake, force, set_, quiet)
 
     command.__doc__ = doc
     command.__name__ = stage

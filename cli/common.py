@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pldmm.engine.errors import PipelineError
+from pldmm.engine.stopping import STOPPED_EXIT, Stopped
 from pldmm.lake.errors import LakeError
 from pldmm_offline.data import DataError
 from pldmm_offline.families import UnknownFamilyError
@@ -61,6 +62,14 @@ PipelineArg = Annotated[
     ),
 ]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output on stderr.")]
+StopAfterOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--stop-after",
+        help="Stop at the first checkpoint after this long (e.g. 2h30m, 90m, 3600) and exit "
+        "75; SIGTERM or SIGUSR1 stops the same way. The same command resumes.",
+    ),
+]
 
 
 def os_error_line(e: OSError) -> str:
@@ -73,12 +82,16 @@ def os_error_line(e: OSError) -> str:
 def guarded(fn):
     """Turn bad-input errors into one line on stderr and exit code 2; a diverged run
     (:class:`NonFiniteError`) and an error of the machine (a full disk, a refused permission,
-    any other :class:`OSError`, memory exhausted) into one line and exit code 1."""
+    any other :class:`OSError`, memory exhausted) into one line and exit code 1; a stop on
+    request (:class:`~pldmm.engine.stopping.Stopped`) into one line and exit code 75."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
+        except Stopped as e:
+            typer.echo(f"stopped: {e}; run the same command again to resume", err=True)
+            raise typer.Exit(STOPPED_EXIT) from None
         except BAD_INPUT as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None

@@ -11,11 +11,14 @@ from typing import Annotated, cast
 import typer
 from rich.table import Table
 
+from pldmm.engine import stopping
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.estimate import RateBook, cost_by_method, evaluate_parts
 from pldmm.engine.executors import make_executor
 from pldmm.engine.progress import Reporter
 from pldmm.engine.provenance import speed_probe
+from pldmm.engine.scheduler import run_sweep
+from pldmm.engine.stopping import STOPPED_EXIT
 from pldmm.engine.sweep import (
     FINISHED,
     NOT_NEEDED,
@@ -25,7 +28,6 @@ from pldmm.engine.sweep import (
     Unit,
     lake_state,
     load_sweep,
-    run_sweep,
     sweep_results,
     units_of,
 )
@@ -34,7 +36,16 @@ from pldmm.lake.remote import open_lake
 from pldmm.lake.store import Lake
 from pldmm_offline.device import DeviceError, runtime_device
 
-from .common import DEFAULT_LAKE, LakeOpt, QuietOpt, app, bench_app, guarded, out, print_json
+from .common import (
+    DEFAULT_LAKE,
+    LakeOpt,
+    QuietOpt,
+    StopAfterOpt,
+    app,
+    guarded,
+    out,
+    print_json,
+)
 
 sweep_app = typer.Typer(
     help="Sweeps: settings x data x methods x seeds, run locally or on a Ray cluster.",
@@ -252,7 +263,16 @@ def _state_doc(sweep: Sweep, state: SweepState, finished: bool) -> dict:
         "cells": cells,
         "units": {
             s.replace(" ", "_"): sum(v == s for v in state.status.values())
-            for s in ("cached", "done", NOT_NEEDED, PUBLISHED, "running", "failed", "blocked")
+            for s in (
+                "cached",
+                "done",
+                NOT_NEEDED,
+                PUBLISHED,
+                "running",
+                "stopped",
+                "failed",
+                "blocked",
+            )
         },
     }
 
@@ -287,8 +307,10 @@ def run_cmd(
     ] = None,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
+    stop_after: StopAfterOpt = None,
 ) -> None:
-    """Run every missing stage of every cell; resumes from the lake when rerun."""
+    """Run every missing stage of every cell; resumes from the lake when rerun. Stopped on
+    request (--stop-after, SIGTERM), it ends with the units at their checkpoints and exit 75."""
     sweep = load_sweep(sweep_file)
     if executor == "local":  # the workers are this machine: its devices, checked up front
         for cell in sweep.cells:
@@ -331,10 +353,11 @@ def run_cmd(
         the_lake.write_record(record, _state_doc(sweep, state, finished=False))
 
     try:  # the record's lease says to `sweep status` that this driver is alive
-        with the_lake.record_writer(record) as own:
+        with the_lake.record_writer(record) as own, stopping.on_request(stop_after):
             if not own:
                 typer.echo(f"warning: {_other_driver(the_lake, sweep.name, record)}", err=True)
             state = run_sweep(sweep, the_lake, uri, ex, on_event, held)
+            why = stopping.requested()
     finally:
         ex.close()
     doc = _state_doc(sweep, state, finished=True)
@@ -354,6 +377,17 @@ def run_cmd(
         for c in failed:
             typer.echo(f"error: cell {c['cell']} failed: {c['reason']}", err=True)
         raise typer.Exit(1)
+    if why is not None and doc["units"]["stopped"] + _left(doc) > 0:
+        typer.echo(
+            f"stopped ({why}): {doc['units']['stopped']} units stopped at their checkpoints, "
+            f"{_left(doc)} cells not finished; run the same command again to resume",
+            err=True,
+        )
+        raise typer.Exit(STOPPED_EXIT)
+
+
+def _left(doc: dict) -> int:
+    return sum(c["state"] != "done" for c in doc["cells"])
 
 
 def _print_cells(cells: list[dict]) -> None:
@@ -415,52 +449,3 @@ def status_cmd(
     out.print(
         f"{n['done']} done, {n['running']} running, {n['failed']} failed, {n['pending']} pending"
     )
-
-
-@bench_app.command("sweep")
-@guarded
-def bench_sweep(
-    sweep_file: SweepArg,
-    jobs: Annotated[
-        list[int] | None, typer.Option("--jobs", help="Worker counts to compare (repeatable).")
-    ] = None,
-    executor: Annotated[str, typer.Option("--executor", help="local or ray.")] = "local",
-    as_json: JsonOpt = False,
-) -> None:
-    """Wall time of a whole sweep from an empty lake at each worker count, one after another
-    in this run (the speed-up is their ratio), beside `sweep plan`'s estimate for it."""
-    import tempfile
-
-    sweep = load_sweep(sweep_file)
-    counts = jobs or [1, 2]
-    rows = []
-    for n in counts:
-        with tempfile.TemporaryDirectory(prefix="pldmm-bench-sweep-") as tmp:
-            root = os.path.join(tmp, "lake")
-            lake = open_lake(root)
-            estimate = _plan_doc(sweep, lake)["estimated_cpu_seconds"]
-            ex = make_executor(executor, n, None)
-            t0 = time.perf_counter()
-            try:
-                state = run_sweep(sweep, lake, root, ex)
-            finally:
-                ex.close()
-            wall = time.perf_counter() - t0
-            failed = [k for k, v in state.status.items() if v in ("failed", "blocked")]
-            if failed:
-                raise typer.Exit(1)
-            rows.append({"jobs": n, "wall_s": round(wall, 1), "estimate_cpu_s": estimate,
-                         "units": len(state.status)})  # fmt: skip
-    base = rows[0]["wall_s"]
-    for r in rows:
-        r["speedup_vs_first"] = round(base / r["wall_s"], 3) if r["wall_s"] else None
-    doc = {"sweep": sweep.name, "executor": executor, "cores": os.cpu_count(),
-           "load_avg_1m": round(os.getloadavg()[0], 2), "runs": rows}  # fmt: skip
-    if as_json:
-        print_json(doc)
-        return
-    for r in rows:
-        out.print(
-            f"--jobs {r['jobs']}: {r['wall_s']} s ({r['speedup_vs_first']}x), "
-            f"plan estimated {r['estimate_cpu_s']} CPU-s"
-        )

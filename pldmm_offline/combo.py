@@ -320,9 +320,12 @@ def train_combos(
     evaluate: Callable[[list[int]], Sequence[float | np.ndarray]] | None = None,
     on_checkpoint: Callable[[int, COMBO], None] | None = None,
     on_progress: Callable[[int, int], None] | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> list[list[dict[str, Any]]]:
     """Run every COMBO of ``combos`` to its ``cfg.steps`` in lockstep, one gradient update of
-    each in turn, and return their learning curves.
+    each in turn, and return their learning curves; ``stop``, asked after every round, ends
+    the run early once it says True, every unfinished COMBO checkpointed first (a batch job's
+    graceful stop: a COMBO below its ``cfg.steps`` tells the caller).
 
     A curve row holds the return in the true env at gradient step 0 (the zero-shot return, on
     a fresh run) and every ``eval_every`` gradient steps. ``evaluate(indices)`` gives the
@@ -359,9 +362,13 @@ def train_combos(
             if combo.step % cfg.checkpoint_every == 0 or combo.step == cfg.steps:
                 saving.append(j)
         points(due, losses)
-        for j in saving:  # after the curve's point, so a checkpoint holds the curve up to it
-            if on_checkpoint is not None:
+        unfinished = any(combos[j].step < combos[j].cfg.steps for j in running)
+        halt = unfinished and stop is not None and stop()
+        for j in running if halt else saving:  # after the curve's point: a checkpoint holds
+            if on_checkpoint is not None:  # the curve up to it
                 on_checkpoint(j, combos[j])
+        if halt:
+            return [c.curve for c in combos]
 
 
 def train_combo(

@@ -226,13 +226,18 @@ class Trainer:
         on_progress: Callable[[int, dict[str, Any]], None] | None = None,
         log_every: int = 100,
         checkpoint_s: float | None = None,
+        stop: Callable[[], bool] | None = None,
     ) -> list[dict[str, Any]]:
         """Train until :attr:`total_steps`; call ``on_checkpoint`` every
         ``cfg.checkpoint_every`` steps and, with ``checkpoint_s``, also at the first step once
         that many seconds have passed since the last call (a slow method's long interval, e.g.
         PE-TS CaDM's 5,000 steps of 35 CPU minutes, then loses little to a kill). The open log
         row is part of the state, so a run resumed from any checkpoint gives the uninterrupted
-        run's weights and history."""
+        run's weights and history.
+
+        ``stop`` is asked after every step: once it says True, the run checkpoints and returns
+        early (:attr:`step` below :attr:`total_steps` tells the caller), a batch job's graceful
+        stop that loses no step."""
         self.model.train()
         saved_at = time.monotonic()
         while self.step < self.total_steps:
@@ -248,9 +253,12 @@ class Trainer:
                 on_progress(self.step, row)
             due = self.step % self.cfg.checkpoint_every == 0 or self.step == self.total_steps
             late = checkpoint_s is not None and time.monotonic() - saved_at >= checkpoint_s
-            if on_checkpoint is not None and (due or late):
+            stopping = stop is not None and self.step < self.total_steps and stop()
+            if on_checkpoint is not None and (due or late or stopping):
                 on_checkpoint(self)
                 saved_at = time.monotonic()
+            if stopping:
+                break
         check_parameters("training", self.step, [self.model])  # also after a resume at the end
         self.model.eval()
         return self.history

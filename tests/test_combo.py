@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from pldmm_offline.adaptation import PersonalizedModel
-from pldmm_offline.combo import COMBO, COMBOConfig, train_combo
+from pldmm_offline.combo import COMBO, COMBOConfig, train_combo, train_combos
 from pldmm_offline.numerics import NonFiniteError
 from pldmm_offline.offpolicy import Batch
 
@@ -104,6 +104,26 @@ def test_a_resumed_run_equals_the_uninterrupted_one(tmp_path):
     resumed.load_state_dict(torch.load(tmp_path / "combo.pt", weights_only=True))
     train_combo(resumed)
     _assert_same_run(resumed, whole)
+
+
+def test_a_stop_request_saves_every_unfinished_combo_and_resumes_to_the_whole_run():
+    """train_combos' ``stop`` says True after 45 rounds (no checkpoint due): both COMBOs are
+    saved there and the call returns; resumed, each is the run that was never stopped."""
+    wholes = [make(steps=100, rollout_every=30, seed=s) for s in (0, 1)]
+    train_combos(wholes)
+    firsts = [make(steps=100, rollout_every=30, seed=s) for s in (0, 1)]
+    saved: dict[int, dict] = {}
+    train_combos(
+        firsts,
+        on_checkpoint=lambda j, c: saved.__setitem__(j, c.state_dict()),
+        stop=lambda: firsts[0].step >= 45,
+    )
+    assert [c.step for c in firsts] == [45, 45] and sorted(saved) == [0, 1]
+    for j, whole in enumerate(wholes):
+        resumed = make(steps=100, rollout_every=30, seed=j)
+        resumed.load_state_dict(saved[j])
+        train_combo(resumed)
+        _assert_same_run(resumed, whole)
 
 
 def test_combo_leaves_the_global_rng_alone():

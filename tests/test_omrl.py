@@ -303,3 +303,46 @@ def test_merpo_killed_in_its_first_curve_point_keeps_its_pretraining(tmp_path, m
     assert "merpo: resuming meta-training at step 0" in logged.lines
     assert "merpo: pretraining restored from the checkpoint" in logged.lines
     _same_artifact(spec, "merpo", whole, fresh)
+
+
+def test_a_stop_request_checkpoints_the_meta_training_where_it_is_and_it_resumes(
+    tmp_path, monkeypatch
+):
+    """A stop requested at step 3 (no curve point, no checkpoint due): FOCAL, MACAW and MerPO
+    save their state there and raise Stopped, with nothing committed; the rerun resumes at
+    step 3 and commits what the uninterrupted run commits, byte for byte."""
+    import contextlib
+
+    from pldmm.engine import stopping
+    from pldmm.engine.cache import plan
+    from pldmm.engine.progress import Bar
+    from pldmm.stages import make_context, run_stage
+
+    spec, whole = _omrl_quick(tmp_path, eval_every=2)
+
+    class StopAtStep3(Reporter):
+        @contextlib.contextmanager
+        def bar(self, description, total):
+            class _Bar(Bar):
+                def update(self, completed):
+                    if "meta-training" in description and completed == 3:
+                        stopping.request("a test's request")
+
+            yield _Bar()
+
+    for code in ("focal", "macaw", "merpo"):
+        run_stage(make_context(whole, spec, Reporter(False)), code)
+        fresh = _fresh_lake(tmp_path, f"fresh-{code}", spec, whole)
+        try:
+            with pytest.raises(stopping.Stopped, match=rf"{code}: stopped at meta-training step 3"):
+                run_stage(make_context(fresh, spec, StopAtStep3(False)), code)
+        finally:
+            stopping.reset()
+        k = plan(spec)[code]
+        assert not fresh.exists(k.kind, k.key)
+        logged = _Logged()
+        if code == "merpo":
+            _no_second_pretraining(monkeypatch)
+        run_stage(make_context(fresh, spec, logged), code)
+        assert f"{code}: resuming meta-training at step 3" in logged.lines
+        _same_artifact(spec, code, whole, fresh)

@@ -20,8 +20,9 @@ from pldmm.cli.app import app
 from pldmm.engine.executors import LocalExecutor
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
+from pldmm.engine.scheduler import run_sweep
 from pldmm.engine.spec import spec_from_dict
-from pldmm.engine.sweep import load_sweep, run_sweep, sweep_results, units_of
+from pldmm.engine.sweep import load_sweep, sweep_results, units_of
 from pldmm.lake.remote import open_lake
 
 runner = CliRunner()

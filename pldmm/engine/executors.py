@@ -26,6 +26,8 @@ class UnitTask:
     lake: str
     threads: int
     command: str = ""  # the driver's command line, for each artifact's provenance
+    deadline: float | None = None  # the driver's stop deadline (epoch s), pldmm.engine.stopping
+    deadline_text: str = ""
 
 
 def run_unit(task: UnitTask) -> dict:
@@ -35,6 +37,7 @@ def run_unit(task: UnitTask) -> dict:
     """
     import torch
 
+    from pldmm.engine import stopping
     from pldmm.engine.progress import Reporter
     from pldmm.engine.provenance import set_command
     from pldmm.lake.remote import open_lake
@@ -42,6 +45,7 @@ def run_unit(task: UnitTask) -> dict:
 
     torch.set_num_threads(task.threads)
     set_command(task.command or None)
+    stopping.set_deadline(task.deadline, task.deadline_text)  # a signal's request is kept
     spec = spec_from_dict(copy.deepcopy(task.doc))
     ctx = make_context(open_lake(task.lake), spec, Reporter(enabled=False))
     if ctx.keys[task.stage].key != task.key:  # the driver and the worker must agree
@@ -57,8 +61,11 @@ def run_unit(task: UnitTask) -> dict:
 class Executor(typing.Protocol):
     """Runs :class:`UnitTask`s somewhere; the scheduler never waits on more than it submitted.
 
-    ``submit`` returns a handle; ``wait`` blocks until at least one submitted handle is done
-    and returns ``(handle, outcome dict | exception)`` pairs for the finished ones.
+    ``submit`` returns a handle; ``wait`` blocks until a submitted handle is done or
+    :data:`WAIT_POLL_S` pass, and returns ``(handle, outcome dict | exception)`` pairs for the
+    finished ones (none after a poll: the driver then looks at its stop request); ``stop``
+    asks the units of ``handles`` to stop at their next stop point
+    (:mod:`pldmm.engine.stopping`), each then finishing with a :class:`Stopped` outcome.
     """
 
     slots: int
@@ -67,6 +74,8 @@ class Executor(typing.Protocol):
     def submit(self, task: UnitTask) -> object: ...
 
     def wait(self, handles: list) -> list[tuple[object, dict | BaseException]]: ...
+
+    def stop(self, handles: list) -> None: ...
 
     def retryable(self, error: BaseException) -> bool: ...
 
@@ -87,11 +96,15 @@ def threads_per_worker(jobs: int, cores: int | None = None) -> int:
 
 
 PARENT_POLL_S = 1.0  # how often a local worker checks that its driver is alive
+WAIT_POLL_S = 1.0  # how often a waiting driver looks at its stop request
 
 
 def _init_worker(threads: int, parent: int) -> None:
+    from pldmm.engine import stopping
+
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ["MKL_NUM_THREADS"] = str(threads)
+    stopping.install(escalate=False)  # SIGTERM: stop at the next stop point
     _exit_with(parent)
 
 
@@ -142,7 +155,7 @@ class LocalExecutor:
     def wait(self, handles: list):
         from concurrent.futures.process import BrokenProcessPool
 
-        done, _ = self._cf.wait(handles, return_when=self._cf.FIRST_COMPLETED)
+        done, _ = self._cf.wait(handles, WAIT_POLL_S, return_when=self._cf.FIRST_COMPLETED)
         out = []
         for f in done:
             try:
@@ -160,6 +173,18 @@ class LocalExecutor:
         from concurrent.futures.process import BrokenProcessPool
 
         return isinstance(error, BrokenProcessPool)
+
+    def stop(self, handles: list) -> None:
+        """SIGTERM to every worker process: each stops its unit at the next stop point. (The
+        pool's processes are its private ``_processes``; a worker that has just exited is
+        skipped.)"""
+        import signal
+
+        for process in list(getattr(self._pool, "_processes", {}).values()):
+            try:
+                os.kill(process.pid, signal.SIGTERM)
+            except (ProcessLookupError, AttributeError, TypeError):
+                pass
 
     def close(self) -> None:
         self._pool.shutdown(cancel_futures=True)
@@ -208,15 +233,26 @@ class RayExecutor:
         return False  # Ray has already retried a lost worker max_retries times
 
     def wait(self, handles: list):
-        ready, _ = self._ray.wait(handles, num_returns=1)
-        out = []
+        from pldmm.engine.stopping import Stopped
+
+        ready, _ = self._ray.wait(handles, num_returns=1, timeout=WAIT_POLL_S)
+        out: list[tuple[object, dict | BaseException]] = []
         for ref in ready:
             try:
                 out.append((ref, self._ray.get(ref)))
+            except self._ray.exceptions.TaskCancelledError:  # stop(): it resumes from its state
+                out.append((ref, Stopped("cancelled on request; resumes from its last save")))
             except BaseException as e:  # noqa: BLE001
                 cause = getattr(e, "cause", None)
                 out.append((ref, cause if isinstance(cause, BaseException) else e))
         return out
+
+    def stop(self, handles: list) -> None:
+        """Cancels the tasks (Ray interrupts them; no stop point is waited for): each unit
+        resumes from what it last saved, its periodic checkpoint or finished units. A deadline
+        (``--stop-after``) is kept by the workers themselves, at their stop points."""
+        for ref in handles:
+            self._ray.cancel(ref)
 
     def close(self) -> None:
         if self._started_here:

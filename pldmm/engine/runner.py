@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from pldmm.engine import stopping
 from pldmm.engine.cache import OMRL_CODES, StageKey
 from pldmm.engine.errors import PipelineError
 from pldmm.engine.progress import Reporter
@@ -98,7 +99,9 @@ def run_pipeline(
     missing, and every stage that reads them is cached); stages named in ``force`` are
     redone, with what they read made first if it is missing. With
     ``until``, only that stage and what it reads run (``pldmm run --until evaluate`` leaves
-    the policy stages out of a long batch job)."""
+    the policy stages out of a long batch job). A stop request (:mod:`pldmm.engine.stopping`)
+    raises :class:`~pldmm.engine.stopping.Stopped` at the next stop point, or before the next
+    stage starts."""
     forced = {check_stage(s) for s in force}
     if spec.tensorboard is not None:  # before any stage runs, not after hours of work
         from pldmm.report.tensorboard import check_writer
@@ -120,6 +123,8 @@ def run_pipeline(
             outcomes[stage] = StageOutcome(stage, key, False, 0.0, needed=False)
             ctx.reporter.log(f"[{stage}] not needed: every stage that reads it is cached ({key})")
             continue
+        if stage in forced or not lake.exists(ctx.keys[stage].kind, key):
+            stopping.check(f"[{stage}]")  # a stop request: no stage starts after it
         outcomes[stage] = o = run_stage(ctx, stage, force=stage in forced)
         ctx.reporter.log(
             f"[{stage}] {'cached' if o.cached else f'done in {o.seconds:.1f}s'} ({o.key})"

@@ -54,14 +54,13 @@ import dataclasses
 import itertools
 import json
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pldmm.engine.cache import OMRL_CODES, STAGES, StageKey, plan
 from pldmm.engine.errors import PipelineError
-from pldmm.engine.executors import MAX_ATTEMPTS, Executor, UnitTask
 from pldmm.engine.spec import (
     OPTIONAL_SECTIONS,
     SECTIONS,
@@ -314,7 +313,8 @@ def not_needed(units: dict[str, Unit], have: set[str]) -> set[str]:
 
 @dataclass
 class SweepState:
-    """Where a sweep stands: per unit ``done``/``cached``/``failed``/``blocked``/``pending``,
+    """Where a sweep stands: per unit ``done``/``cached``/``failed``/``blocked``/``pending``/
+    ``stopped`` (on request, its saved state kept for the next run),
     or ``not needed`` (:func:`not_needed`), which counts as finished."""
 
     units: dict[str, Unit]
@@ -333,6 +333,8 @@ class SweepState:
                 state = "failed"
             elif any(s == "running" for s in states):
                 state = "running"
+            elif any(s == "stopped" for s in states):
+                state = "stopped"
             else:
                 state = "pending"
             why = next((self.reasons[k] for k in keys if k in self.reasons), None)
@@ -346,96 +348,6 @@ class SweepState:
                 }
             )
         return rows
-
-
-def one_line(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0] if text else ''}".strip()
-
-
-def run_sweep(
-    sweep: Sweep,
-    lake,
-    lake_uri: str,
-    executor: Executor,
-    on_event: Callable[[str, Unit, SweepState], None] | None = None,
-    published=None,
-) -> SweepState:
-    """Run every missing unit of ``sweep`` on ``executor``; return the final state.
-
-    Units whose artifact is committed count as ``cached``; those that nothing left to make
-    reads count as ``not needed``, or ``published`` when the published lake ``published``
-    holds them (:func:`unit_status`); a failed unit marks everything downstream of it
-    ``blocked`` and the rest of the sweep goes on.
-    """
-    from pldmm.engine.provenance import current_command
-
-    command = current_command()
-    units = units_of(sweep)
-    state = SweepState(units)
-    cached = {key for key, u in units.items() if lake.exists(u.kind, key)}
-    held = {key for key, u in units.items() if published and published.exists(u.kind, key)}
-    for key, s in unit_status(units, cached, held).items():
-        if s != "pending":
-            state.status[key] = s
-    for key, u in units.items():
-        if u.imported and key not in state.status:
-            state.status[key] = "failed"
-            state.reasons[key] = f"imported dataset {key} is not in the lake"
-    running: dict[object, str] = {}
-    attempts: dict[str, int] = {}
-
-    def ready(u: Unit) -> bool:  # (a unit that runs has no "not needed" upstream)
-        return all(state.status.get(d) in ("done", "cached") for d in u.deps)
-
-    def block_downstream() -> None:
-        changed = True
-        while changed:
-            changed = False
-            for key, u in units.items():
-                if key in state.status:
-                    continue
-                if any(state.status.get(d) in ("failed", "blocked") for d in u.deps):
-                    state.status[key] = "blocked"
-                    bad = next(d for d in u.deps if state.status.get(d) in ("failed", "blocked"))
-                    state.reasons[key] = state.reasons.get(bad, f"upstream {bad} failed")
-                    changed = True
-
-    block_downstream()
-    while True:
-        for key, u in units.items():  # submit what is ready, up to the executor's slots
-            if len(running) >= executor.slots:
-                break
-            if key in state.status or not ready(u):
-                continue
-            task = UnitTask(
-                sweep.cells[u.cell].doc, u.stage, key, lake_uri, executor.threads, command
-            )
-            running[executor.submit(task)] = key
-            state.status[key] = "running"
-            if on_event:
-                on_event("start", u, state)
-        if not running:
-            break
-        for handle, outcome in executor.wait(list(running)):
-            key = running.pop(handle)
-            if isinstance(outcome, BaseException) and executor.retryable(outcome):
-                attempts[key] = attempts.get(key, 1) + 1
-                if attempts[key] <= MAX_ATTEMPTS:
-                    del state.status[key]  # submitted again by the next round
-                    if on_event:
-                        on_event("retry", units[key], state)
-                    continue
-            if isinstance(outcome, BaseException):
-                state.status[key] = "failed"
-                state.reasons[key] = f"{units[key].stage}: {one_line(outcome)}"
-            else:
-                state.status[key] = "cached" if outcome["cached"] else "done"
-                state.seconds[key] = outcome["seconds"]
-            if on_event:
-                on_event(state.status[key], units[key], state)
-        block_downstream()
-    return state
 
 
 def sweep_results(sweep: Sweep, lake) -> list[dict]:

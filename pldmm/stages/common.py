@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from pldmm.engine import stopping
 from pldmm.lake.work import WorkArea
 from pldmm_offline.device import generator_on
 from pldmm_offline.evaluation import (
@@ -105,10 +106,16 @@ class WorkUnits:
         self.work.put_file_unit(f"{name}.npz", lambda p: write_npz(p, arrays))
 
     def json(self, name: str, compute: Callable[[], dict]) -> dict:
+        """The JSON unit ``name``, computed first if it is missing (a stop point)."""
+        if not self.has(name):
+            stopping.check(f"unit {name}")
         path = self.work.file_unit(f"{name}.json", lambda p: p.write_text(json.dumps(compute())))
         return json.loads(path.read_text())
 
     def arrays(self, name: str, compute: Callable[[], dict[str, np.ndarray]]) -> Path:
+        """The ``.npz`` unit ``name``, computed first if it is missing (a stop point)."""
+        if not self.has(name, ".npz"):
+            stopping.check(f"unit {name}")
         return self.work.file_unit(f"{name}.npz", lambda p: write_npz(p, compute()))
 
 

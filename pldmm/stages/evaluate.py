@@ -15,6 +15,7 @@ from typing import Any, NamedTuple, cast
 import numpy as np
 import torch
 
+from pldmm.engine import stopping
 from pldmm.engine.context import (
     StageContext,
     dataset_tasks,
@@ -115,6 +116,7 @@ def plan_episodes(
     size = 1 if online else cfg.batch_units or len(missing)
     batches = [missing[i : i + size] for i in range(0, len(missing), size)]
     for b, batch in enumerate(batches):
+        stopping.check(f"evaluate: {label}: MPC batch {b + 1}/{len(batches)}")  # a stop point
         owner = np.repeat([j for j, _ in batch], n)
         per_episode = EpisodeModels(models, torch.as_tensor(owner, device="cpu"), rewards)
         seeds = [seed_for(cfg.seed, tasks[j].position, 1, r) for j, r in batch]
@@ -174,6 +176,7 @@ def prediction_units(
         with units(actions) as shelved:
             missing = [j for j, name in enumerate(names) if not shelved.has(name, ".npz")]
             if missing:
+                stopping.check(f"evaluate: {label}: prediction errors ({actions} actions)")
                 errors = prediction_errors(
                     fam,
                     [tasks[j].params for j in missing],

@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from pldmm.engine import stopping
 from pldmm.engine.context import (
     StageContext,
     dataset_tasks,
@@ -77,6 +78,7 @@ def _ppo_runs(
             suffix = "" if r == 0 else f"-run{r}"
             unit = f"{tid}{suffix}"  # one unit per trained run: a kill loses at most one run
             if (done := work.unit(unit)) is None:
+                stopping.check(f"ppo: {unit}")  # the runs trained so far are sealed units
                 name = tid if cfg.repeats == 1 else f"{tid} run {r + 1}/{cfg.repeats}"
                 with ctx.reporter.bar(f"ppo: {name} in the model", cfg.timesteps) as bar:
                     agent, curve = train_ppo_in_model(models[tid], fam, params, run_cfg, bar.update)
@@ -226,7 +228,12 @@ def stage_combo(ctx: StageContext, w: ArtifactWriter) -> None:
             done[j] = step
             bar.update(sum(done))
 
-        curves = train_combos(combos, evaluate, save, progress)
+        curves = train_combos(combos, evaluate, save, progress, stop=stopping.stop_now)
+    if any(c.step < c.cfg.steps for c in combos):  # a stop request, every COMBO saved
+        raise stopping.Stopped(
+            f"combo: stopped at gradient step {min(c.step for c in combos)} of {cfg.steps} "
+            f"({stopping.requested()}); its checkpoints resume it"
+        )
     for task, combo in zip(tasks, combos, strict=True):
         torch.save(to_cpu(combo.actor.state_dict()), w.file(f"combo-{task['task_id']}.pt"))
     ev = ctx.spec.evaluate
@@ -358,6 +365,14 @@ def stage_omrl(code: str, ctx: StageContext, w: ArtifactWriter) -> None:
                 evaluate()
             elif resumable and time.monotonic() - saved_at >= OMRL_CHECKPOINT_S:
                 checkpoint()  # between curve points too: a long meta-training loses little
+            if method.step < cfg.steps and (why := stopping.requested()) is not None:
+                if resumable:
+                    checkpoint()
+                kept = "its checkpoint resumes it" if resumable else "not resumable: it restarts"
+                raise stopping.Stopped(
+                    f"{code}: stopped at meta-training step {method.step} of {cfg.steps} "
+                    f"({why}); {kept}"
+                )
     torch.save(to_cpu(method.state_dict()), w.file(f"{code}.pt"))
     results = []
     for i, (t, b) in enumerate(test):

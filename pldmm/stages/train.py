@@ -9,6 +9,7 @@ import time
 import numpy as np
 import torch
 
+from pldmm.engine import stopping
 from pldmm.engine.context import (
     StageContext,
     action_dim,
@@ -66,6 +67,12 @@ def fit_model(ctx: StageContext, w: ArtifactWriter, stage: str) -> None:
             on_checkpoint=save_checkpoint,
             on_progress=lambda s, _: bar.update(s),
             checkpoint_s=TRAIN_CHECKPOINT_S,
+            stop=stopping.stop_now,
+        )
+    if trainer.step < trainer.total_steps:  # a stop request, its checkpoint saved
+        raise stopping.Stopped(
+            f"{stage}: stopped at step {trainer.step} of {trainer.total_steps} "
+            f"({stopping.requested()}); its checkpoint resumes it"
         )
     elapsed = time.perf_counter() - t0
     torch.save(model.to("cpu").state_dict(), w.file("model.pt"))

@@ -1,0 +1,120 @@
+"""The scheduler of a sweep: its missing units run on an executor as their inputs are made, a
+failure blocks what reads it, a stop request (pldmm.engine.stopping) ends it at the units' stop
+points (the sweep file's cells and units are :mod:`pldmm.engine.sweep`'s)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from pldmm.engine.executors import MAX_ATTEMPTS, Executor, UnitTask
+from pldmm.engine.sweep import Sweep, SweepState, Unit, unit_status, units_of
+
+
+def one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}".strip()
+
+
+def run_sweep(
+    sweep: Sweep,
+    lake,
+    lake_uri: str,
+    executor: Executor,
+    on_event: Callable[[str, Unit, SweepState], None] | None = None,
+    published=None,
+) -> SweepState:
+    """Run every missing unit of ``sweep`` on ``executor``; return the final state.
+
+    Units whose artifact is committed count as ``cached``; those that nothing left to make
+    reads count as ``not needed``, or ``published`` when the published lake ``published``
+    holds them (:func:`unit_status`); a failed unit marks everything downstream of it
+    ``blocked`` and the rest of the sweep goes on. Once a stop is requested
+    (:mod:`pldmm.engine.stopping`: a signal or the deadline, here or in a worker) no unit
+    starts; the running ones are asked to stop (a signal is passed on; a deadline the workers
+    keep) and end ``stopped``, their saved state kept for the next run.
+    """
+    from pldmm.engine import stopping
+    from pldmm.engine.provenance import current_command
+
+    command = current_command()
+    units = units_of(sweep)
+    state = SweepState(units)
+    cached = {key for key, u in units.items() if lake.exists(u.kind, key)}
+    held = {key for key, u in units.items() if published and published.exists(u.kind, key)}
+    for key, s in unit_status(units, cached, held).items():
+        if s != "pending":
+            state.status[key] = s
+    for key, u in units.items():
+        if u.imported and key not in state.status:
+            state.status[key] = "failed"
+            state.reasons[key] = f"imported dataset {key} is not in the lake"
+    running: dict[object, str] = {}
+    attempts: dict[str, int] = {}
+
+    def ready(u: Unit) -> bool:  # (a unit that runs has no "not needed" upstream)
+        return all(state.status.get(d) in ("done", "cached") for d in u.deps)
+
+    def block_downstream() -> None:
+        changed = True
+        while changed:
+            changed = False
+            for key, u in units.items():
+                if key in state.status:
+                    continue
+                if any(state.status.get(d) in ("failed", "blocked") for d in u.deps):
+                    state.status[key] = "blocked"
+                    bad = next(d for d in u.deps if state.status.get(d) in ("failed", "blocked"))
+                    state.reasons[key] = state.reasons.get(bad, f"upstream {bad} failed")
+                    changed = True
+
+    block_downstream()
+    passed_on = False  # a signal's request, passed on to the running units
+    while True:
+        halted = stopping.requested() is not None
+        if halted and stopping.signalled() and not passed_on:
+            executor.stop(list(running))
+            passed_on = True
+        for key, u in units.items():  # submit what is ready, up to the executor's slots
+            if len(running) >= executor.slots or halted:
+                break
+            if key in state.status or not ready(u):
+                continue
+            task = UnitTask(
+                sweep.cells[u.cell].doc,
+                u.stage,
+                key,
+                lake_uri,
+                executor.threads,
+                command,
+                stopping.deadline(),
+                stopping.deadline_text(),
+            )
+            running[executor.submit(task)] = key
+            state.status[key] = "running"
+            if on_event:
+                on_event("start", u, state)
+        if not running:
+            break
+        for handle, outcome in executor.wait(list(running)):
+            key = running.pop(handle)
+            if isinstance(outcome, BaseException) and executor.retryable(outcome):
+                attempts[key] = attempts.get(key, 1) + 1
+                if attempts[key] <= MAX_ATTEMPTS:
+                    del state.status[key]  # submitted again by the next round
+                    if on_event:
+                        on_event("retry", units[key], state)
+                    continue
+            if isinstance(outcome, stopping.Stopped):  # saved what it did; the next run resumes
+                state.status[key] = "stopped"
+                state.reasons[key] = str(outcome)
+                stopping.request(f"unit {units[key].stage} stopped")  # a worker's own deadline
+            elif isinstance(outcome, BaseException):
+                state.status[key] = "failed"
+                state.reasons[key] = f"{units[key].stage}: {one_line(outcome)}"
+            else:
+                state.status[key] = "cached" if outcome["cached"] else "done"
+                state.seconds[key] = outcome["seconds"]
+            if on_event:
+                on_event(state.status[key], units[key], state)
+        block_downstream()
+    return state

@@ -1,0 +1,137 @@
+"""Stopping on request (pldmm.engine.stopping): a batch job's SIGTERM or a --stop-after
+deadline stops a run at its next checkpoint, exit 75, and the same command resumes it."""
+
+import json
+import signal
+import subprocess
+import time
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from pldmm.cli.app import app
+from pldmm.engine import stopping
+from pldmm.engine.errors import PipelineError
+from pldmm.engine.sweep import load_sweep
+from pldmm.lake.remote import open_lake
+from pldmm_offline.methods.pldmm import PLDMM
+from pldmm_offline.training import TrainConfig, Trainer, build_model
+from tests.test_model import SMALL, toy_data
+from tests.test_sweep import PLDMM as PLDMM_CLI
+from tests.test_sweep import _long_training, _wait_for, write_sweep
+
+runner = CliRunner()
+
+
+@pytest.mark.parametrize(
+    ("text", "seconds"), [("2h30m", 9000), ("90m", 5400), ("45s", 45), ("1.5h", 5400), ("60", 60)]
+)
+def test_durations(text, seconds):
+    assert stopping.parse_duration(text) == seconds
+
+
+@pytest.mark.parametrize("text", ["soon", "2x", "-5", "inf", "1h junk"])
+def test_a_bad_duration_is_named(text):
+    with pytest.raises(PipelineError, match="--stop-after"):
+        stopping.parse_duration(text)
+
+
+def _trainer(seed=0):
+    data = toy_data([-1.0, 1.0], episodes=6, steps=12)
+    model = build_model(data, 2, SMALL, seed=seed)
+    return Trainer(PLDMM, model, data, TrainConfig(steps=30, batch_size=32, checkpoint_every=100))
+
+
+def test_a_training_stopped_on_request_checkpoints_and_resumes_to_the_uninterrupted_run():
+    """stop() says True after 11 steps: the run saves a checkpoint there (not due by
+    checkpoint_every) and returns; a fresh trainer resumed from it ends with the uninterrupted
+    run's weights and history, bit for bit."""
+    whole = _trainer()
+    whole.run(log_every=5)
+    saved: list[dict] = []
+    first = _trainer()
+    history = first.run(
+        on_checkpoint=lambda t: saved.append(t.state_dict()),
+        log_every=5,
+        stop=lambda: first.step >= 11,
+    )
+    assert first.step == 11 < first.total_steps
+    assert [s["step"] for s in saved] == [11]
+    assert [r["step"] for r in history] == [5, 10]
+    resumed = _trainer()
+    resumed.load_state_dict(saved[-1])
+    resumed.run(log_every=5)
+    assert resumed.history == whole.history
+    for k, v in whole.model.state_dict().items():
+        assert torch.equal(v, resumed.model.state_dict()[k]), k
+
+
+def test_a_deadline_stops_pldmm_run_at_the_training_and_the_rerun_resumes(tmp_path, tiny_doc):
+    """The data first, then `pldmm run --stop-after 0s`: no stage starts (exit 75, one line,
+    nothing new in the lake). A deadline inside the training: it stops at a checkpoint and
+    the rerun resumes from that step."""
+    write_sweep(tmp_path, tiny_doc)  # base.toml: the tiny pipeline
+    base, lake_dir = str(tmp_path / "base.toml"), str(tmp_path / "lake")
+    res = runner.invoke(app, ["run", base, "--lake", lake_dir, "--until", "collect", "-q"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["run", base, "--lake", lake_dir, "--stop-after", "0s", "-q"])
+    assert res.exit_code == stopping.STOPPED_EXIT, res.output
+    assert res.stderr.strip().splitlines() == [
+        "stopped: [train]: stopped before it started (--stop-after 0s); run the same command "
+        "again to resume"
+    ]
+    assert not (tmp_path / "lake" / "models").exists()
+    # a deadline that passes inside the training: the train stage's own stop point
+    over = ["--set", "train.steps=100000", "--set", "train.checkpoint_every=100000"]
+    res = runner.invoke(app, ["train", base, "--lake", lake_dir, *over, "--stop-after", "3s"])
+    assert res.exit_code == stopping.STOPPED_EXIT, res.output
+    line = res.stderr.strip().splitlines()[-1]
+    assert line.startswith("stopped: train: stopped at step ") and "of 100000" in line
+    step = int(line.split("at step ")[1].split()[0])
+    assert 0 < step < 100000
+    res = runner.invoke(app, ["train", base, "--lake", lake_dir, *over, "--stop-after", "1s"])
+    assert res.exit_code == stopping.STOPPED_EXIT
+    assert f"resuming from checkpoint at step {step}" in res.stderr
+    assert stopping.requested() is None  # the command put things back
+
+
+def test_sigterm_stops_a_sweep_worker_at_a_checkpoint_and_the_record_says_stopped(
+    tmp_path, tiny_doc
+):
+    """SIGTERM to the driver alone: it passes the signal to its worker, whose training saves
+    a checkpoint at its next step and stops; the driver exits 75 with one line, its record
+    says the cell stopped, the lease is free and the step is the checkpoint's."""
+    path = _long_training(tmp_path, tiny_doc)
+    lake_dir = tmp_path / "lake"
+    train = load_sweep(path).cells[0].keys["train"]
+    err = tmp_path / "driver.err"
+    with err.open("w") as sink:
+        proc = subprocess.Popen(
+            [*PLDMM_CLI, "sweep", "run", str(path), "--lake", str(lake_dir), "--quiet"],
+            stdout=subprocess.DEVNULL,
+            stderr=sink,
+        )
+        try:
+            work = lake_dir / "_work" / "models" / train.key
+            _wait_for(lambda: work.is_dir() and any(work.glob("checkpoint*.pt")))
+            time.sleep(0.5)  # some steps past the first checkpoint
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert rc == stopping.STOPPED_EXIT, err.read_text()
+    last = err.read_text().strip().splitlines()[-1]
+    assert last.startswith("stopped (SIGTERM): 1 units stopped at their checkpoints"), last
+    lake = open_lake(lake_dir)
+    assert not lake.exists("models", train.key)
+    assert not lake.leases.is_held("models", train.key)
+    record = lake.read_record("sweep-t")
+    assert record is not None, list((lake_dir / "_records").glob("*"))
+    assert [c["state"] for c in record["cells"]] == ["stopped"]
+    assert record["units"]["stopped"] == 1
+    assert "train: stopped at step" in record["cells"][0]["reason"]
+    index = json.loads((work / "checkpoint.json").read_text())
+    assert (work / index["file"]).stat().st_size == index["bytes"]  # whole, for the next run
