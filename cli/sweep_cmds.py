@@ -409,9 +409,10 @@ def status_cmd(
     published: PublishedOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Cells done / running / failed / pending: the lake's artifacts, and the last driver's
-    record for what is running and why a cell failed. A cell the record says is running is
-    pending when no live driver holds the record (its run was killed)."""
+    """Cells done / running / stopped / failed / pending: the lake's artifacts, and the last
+    driver's record for what is running, stopped on request, or why a cell failed. A cell the
+    record says is running is pending when no live driver holds the record (its run was
+    killed)."""
     sweep = load_sweep(sweep_file)
     the_lake = open_lake(lake)
     state = lake_state(sweep, the_lake, _published(published))
@@ -425,7 +426,7 @@ def status_cmd(
     cells = state.cell_status(sweep)
     for c in cells:
         r = recorded.get(c["cell"], {})
-        if c["state"] == "done" or r.get("state") not in ("running", "failed"):
+        if c["state"] == "done" or r.get("state") not in ("running", "failed", "stopped"):
             continue
         if r["state"] == "running" and alive is False:
             c["reason"] = "its run stopped before it finished (no live driver): run it again"
@@ -435,7 +436,8 @@ def status_cmd(
         "sweep": sweep.name,
         "cells": cells,
         "counts": {
-            s: sum(c["state"] == s for c in cells) for s in ("done", "running", "failed", "pending")
+            s: sum(c["state"] == s for c in cells)
+            for s in ("done", "running", "stopped", "failed", "pending")
         },
         "last_run": (
             {**{k: last.get(k) for k in ("updated", "finished")}, "alive": alive} if last else None
@@ -447,5 +449,6 @@ def status_cmd(
     _print_cells(cells)
     n = cast(dict[str, int], doc["counts"])
     out.print(
-        f"{n['done']} done, {n['running']} running, {n['failed']} failed, {n['pending']} pending"
+        f"{n['done']} done, {n['running']} running, {n['stopped']} stopped, {n['failed']} "
+        f"failed, {n['pending']} pending"
     )

@@ -135,3 +135,63 @@ def test_sigterm_stops_a_sweep_worker_at_a_checkpoint_and_the_record_says_stoppe
     assert "train: stopped at step" in record["cells"][0]["reason"]
     index = json.loads((work / "checkpoint.json").read_text())
     assert (work / index["file"]).stat().st_size == index["bytes"]  # whole, for the next run
+    status = runner.invoke(app, ["sweep", "status", str(path), "--lake", str(lake_dir), "--json"])
+    doc = json.loads(status.stdout)
+    assert doc["counts"]["stopped"] == 1 and doc["last_run"]["alive"] is False
+    assert "its checkpoint resumes it" in doc["cells"][0]["reason"]
+
+
+def test_a_sweep_deadline_reaches_its_workers_and_the_rerun_resumes(tmp_path, tiny_doc):
+    """`sweep run --stop-after 25s`: the driver hands its deadline to the unit, whose training
+    stops itself there (no signal); exit 75, the record says stopped, and the rerun resumes
+    the training from its checkpoint."""
+    path = _long_training(tmp_path, tiny_doc)
+    lake_dir = str(tmp_path / "lake")
+    run = ["sweep", "run", str(path), "--lake", lake_dir]
+    res = runner.invoke(app, [*run, "--stop-after", "25s"])
+    assert res.exit_code == stopping.STOPPED_EXIT, res.output
+    assert (
+        res.stderr.strip()
+        .splitlines()[-1]
+        .startswith(
+            "stopped (--stop-after 25s): 1 units stopped at their checkpoints, 1 cells not finished"
+        )
+    )
+    record = open_lake(lake_dir).read_record("sweep-t")
+    assert record is not None and record["units"]["stopped"] == 1
+    reason = record["cells"][0]["reason"]
+    assert "(--stop-after 25s); its checkpoint resumes it" in reason
+    step = int(reason.split("at step ")[1].split()[0])
+    res = runner.invoke(app, [*run, "--stop-after", "2s"])
+    assert res.exit_code == stopping.STOPPED_EXIT, res.output
+    reason = open_lake(lake_dir).read_record("sweep-t")["cells"][0]["reason"]
+    assert int(reason.split("at step ")[1].split()[0]) > step  # it went on from there
+
+
+def test_sigterm_to_a_ray_driver_cancels_its_units_and_exits_75(tmp_path, tiny_doc):
+    """On Ray a signal cancels the running tasks (Ray interrupts them; each resumes from its
+    last periodic save): the driver still ends with exit 75 and a record that says stopped."""
+    pytest.importorskip("ray", reason="Ray is a dev dependency: make venv installs it")
+    path = _long_training(tmp_path, tiny_doc)
+    lake_dir = tmp_path / "lake"
+    train = load_sweep(path).cells[0].keys["train"]
+    err = tmp_path / "driver.err"
+    cmd = [*PLDMM_CLI, "sweep", "run", str(path), "--lake", str(lake_dir), "--quiet"]
+    with err.open("w") as sink:
+        proc = subprocess.Popen(
+            [*cmd, "--executor", "ray", "--jobs", "1"], stdout=subprocess.DEVNULL, stderr=sink
+        )
+        try:
+            work = lake_dir / "_work" / "models" / train.key
+            _wait_for(lambda: work.is_dir() and any(work.glob("checkpoint*.pt")), timeout=300)
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert rc == stopping.STOPPED_EXIT, err.read_text()[-2000:]
+    assert "stopped (SIGTERM): 1 units stopped" in err.read_text()
+    record = open_lake(lake_dir).read_record("sweep-t")
+    assert [c["state"] for c in record["cells"]] == ["stopped"]
+    assert "cancelled on request" in record["cells"][0]["reason"]

@@ -261,7 +261,7 @@ def test_a_driver_killed_alone_takes_its_workers_with_it_and_status_says_so(tmp_
     _wait_for(lambda: not lake.leases.is_held("models", train.key), timeout=30)
     assert not lake.exists("models", train.key)
     doc = json.loads(runner.invoke(app, status).stdout)
-    assert doc["counts"] == {"done": 0, "running": 0, "failed": 0, "pending": 1}
+    assert doc["counts"] == {"done": 0, "running": 0, "stopped": 0, "failed": 0, "pending": 1}
     assert doc["last_run"]["alive"] is False
     assert "no live driver" in doc["cells"][0]["reason"]
 
@@ -309,7 +309,13 @@ def test_plan_and_status_before_running(tmp_path, tiny_doc):
     res = runner.invoke(
         app, ["sweep", "status", str(path), "--lake", str(tmp_path / "l"), "--json"]
     )
-    assert json.loads(res.stdout)["counts"] == {"done": 0, "running": 0, "failed": 0, "pending": 4}
+    assert json.loads(res.stdout)["counts"] == {
+        "done": 0,
+        "running": 0,
+        "stopped": 0,
+        "failed": 0,
+        "pending": 4,
+    }
 
 
 @pytest.mark.parametrize(

@@ -107,7 +107,8 @@ def run_sweep(
             if isinstance(outcome, stopping.Stopped):  # saved what it did; the next run resumes
                 state.status[key] = "stopped"
                 state.reasons[key] = str(outcome)
-                stopping.request(f"unit {units[key].stage} stopped")  # a worker's own deadline
+                if stopping.requested() is None:  # the driver's own deadline names it first
+                    stopping.request(f"unit {units[key].stage} stopped")  # a worker's signal
             elif isinstance(outcome, BaseException):
                 state.status[key] = "failed"
                 state.reasons[key] = f"{units[key].stage}: {one_line(outcome)}"
