@@ -12,7 +12,9 @@ from typer.testing import CliRunner
 
 from pldmm.cli.app import app
 from pldmm.engine import stopping
+from pldmm.engine.cache import plan
 from pldmm.engine.errors import PipelineError
+from pldmm.engine.spec import load_spec
 from pldmm.engine.sweep import load_sweep
 from pldmm.lake.remote import open_lake
 from pldmm_offline.methods.pldmm import PLDMM
@@ -81,7 +83,9 @@ def test_a_deadline_stops_pldmm_run_at_the_training_and_the_rerun_resumes(tmp_pa
         "stopped: [train]: stopped before it started (--stop-after 0s); run the same command "
         "again to resume"
     ]
-    assert not (tmp_path / "lake" / "models").exists()
+    k = plan(load_spec(base))["train"]
+    assert not open_lake(lake_dir).exists(k.kind, k.key)
+    assert not (tmp_path / "lake" / "_work" / k.kind / k.key).exists()  # it never started
     # a deadline that passes inside the training: the train stage's own stop point
     over = ["--set", "train.steps=100000", "--set", "train.checkpoint_every=100000"]
     res = runner.invoke(app, ["train", base, "--lake", lake_dir, *over, "--stop-after", "3s"])
@@ -195,3 +199,20 @@ def test_sigterm_to_a_ray_driver_cancels_its_units_and_exits_75(tmp_path, tiny_d
     record = open_lake(lake_dir).read_record("sweep-t")
     assert [c["state"] for c in record["cells"]] == ["stopped"]
     assert "cancelled on request" in record["cells"][0]["reason"]
+
+
+def test_evaluate_stops_before_its_first_missing_unit(tmp_path, tiny_doc):
+    """A stage command with a deadline already passed: evaluate stops at its first unit of
+    work that is not on its shelf (exit 75, nothing committed); without one it runs."""
+    write_sweep(tmp_path, tiny_doc)
+    base, lake_dir = str(tmp_path / "base.toml"), str(tmp_path / "lake")
+    res = runner.invoke(app, ["run", base, "--lake", lake_dir, "--until", "adapt", "-q"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["evaluate", base, "--lake", lake_dir, "--stop-after", "0", "-q"])
+    assert res.exit_code == stopping.STOPPED_EXIT, res.output
+    assert "stopped: evaluate: " in res.stderr and "stopped before it started" in res.stderr
+    k = plan(load_spec(base))["evaluate"]
+    assert not open_lake(lake_dir).exists(k.kind, k.key)
+    res = runner.invoke(app, ["evaluate", base, "--lake", lake_dir, "-q"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["cached"] is False
