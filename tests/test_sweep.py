@@ -442,3 +442,39 @@ def test_unit_status_remakes_the_whole_upstream_of_what_is_to_be_made():
         "model": NOT_NEEDED,
         "data": NOT_NEEDED,
     }
+
+
+def test_a_unit_another_writer_holds_is_left_to_it_and_taken_up_when_its_lease_frees(
+    tmp_path, tiny_doc
+):
+    """Another writer (this test, standing for a second driver or batch job) holds the lease of
+    cell 0's training: the driver trains cell 1 instead of queueing on that lease, finishes
+    cell 1, then waits. Once the lease is free with nothing committed (the writer died), the
+    driver makes cell 0 itself. So N drivers of one lake share a sweep's units."""
+    path = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0, 1]\n")
+    lake_dir = tmp_path / "lake"
+    sweep = load_sweep(path)
+    held, other = (c.keys["train"] for c in sweep.cells)
+    other_eval = sweep.cells[1].keys["evaluate"]
+    lake = open_lake(lake_dir)
+    log = tmp_path / "driver.err"
+    run = [*PLDMM, "sweep", "run", str(path), "--lake", str(lake_dir), "--jobs", "1"]
+    proc = None
+    try:
+        with lake.leases.hold(held.kind, held.key), log.open("w") as sink:
+            proc = subprocess.Popen(run, stdout=subprocess.DEVNULL, stderr=sink)
+            _wait_for(lambda: lake.exists(other_eval.kind, other_eval.key))  # cell 1, whole
+            time.sleep(1.0)  # the driver looks again, and leaves the held unit alone
+            assert not lake.exists(held.kind, held.key)
+            assert not (lake_dir / "_work" / held.kind / held.key).exists()
+            assert proc.poll() is None  # waiting for the unit another writer holds
+        assert proc.wait(timeout=300) == 0, log.read_text()[-2000:]
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    text = log.read_text()
+    cell0, cell1 = (c.name for c in sweep.cells)
+    assert text.index(f"train started ({cell1}") < text.index(f"train started ({cell0}"), text
+    assert all(lake.exists(u.kind, key) for key, u in units_of(sweep).items())
+    assert other.key != held.key and lake.verify() == []

@@ -4,10 +4,13 @@ points (the sweep file's cells and units are :mod:`pldmm.engine.sweep`'s)."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 from pldmm.engine.executors import MAX_ATTEMPTS, Executor, UnitTask
 from pldmm.engine.sweep import Sweep, SweepState, Unit, unit_status, units_of
+
+ELSEWHERE_POLL_S = 2.0  # how often a driver with nothing of its own to run looks again
 
 
 def one_line(e: BaseException) -> str:
@@ -28,7 +31,11 @@ def run_sweep(
     Units whose artifact is committed count as ``cached``; those that nothing left to make
     reads count as ``not needed``, or ``published`` when the published lake ``published``
     holds them (:func:`unit_status`); a failed unit marks everything downstream of it
-    ``blocked`` and the rest of the sweep goes on. Once a stop is requested
+    ``blocked`` and the rest of the sweep goes on. A ready unit whose lease another writer
+    holds (a second driver of the lake, another batch job) is left to it: this driver takes the
+    next ready unit instead, and counts the other's ``cached`` once it is committed (so N
+    drivers of one sweep on one lake share its work rather than queue on one unit's lease; a
+    unit whose writer died, its lease free again, is taken up here). Once a stop is requested
     (:mod:`pldmm.engine.stopping`: a signal or the deadline, here or in a worker) no unit
     starts; the running ones are asked to stop (a signal is passed on; a deadline the workers
     keep) and end ``stopped``, their saved state kept for the next run.
@@ -74,10 +81,19 @@ def run_sweep(
         if halted and stopping.signalled() and not passed_on:
             executor.stop(list(running))
             passed_on = True
+        elsewhere = False  # a ready unit another writer holds the lease of
         for key, u in units.items():  # submit what is ready, up to the executor's slots
             if len(running) >= executor.slots or halted:
                 break
             if key in state.status or not ready(u):
+                continue
+            if lake.exists(u.kind, key):  # another driver of the lake made it meanwhile
+                state.status[key] = "cached"
+                if on_event:
+                    on_event("cached", u, state)
+                continue
+            if lake.leases.is_held(u.kind, key):  # another driver makes it now: take another
+                elsewhere = True
                 continue
             task = UnitTask(
                 sweep.cells[u.cell].doc,
@@ -94,6 +110,9 @@ def run_sweep(
             if on_event:
                 on_event("start", u, state)
         if not running:
+            if elsewhere and not halted:  # only units another driver makes: wait for them
+                time.sleep(ELSEWHERE_POLL_S)
+                continue
             break
         for handle, outcome in executor.wait(list(running)):
             key = running.pop(handle)
