@@ -194,6 +194,46 @@ def test_killed_worker_is_retried_and_the_lake_stays_clean(tmp_path, tiny_doc):
     assert lake.exists("models", train.key)
 
 
+def test_a_worker_killed_beside_a_busy_one_leaves_the_pool_to_recover(tmp_path, tiny_doc):
+    """Two workers, each training a cell; one is killed. The process pool then terminates
+    the other (SIGTERM) and joins it: that worker, in a unit, stops it at its next step
+    (checkpointed) and ends, so the pool is replaced, both units are retried, resume and the
+    sweep finishes (a worker that only requested a stop and went on waiting for work would
+    hang the pool's join, and the driver with it)."""
+    path = write_sweep(
+        tmp_path,
+        tiny_doc,
+        "[axes]\nseed = [0, 1]\n",
+        extra="[base]\ntrain = {steps = 2000, batch_size = 32, checkpoint_every = 10}\n",
+    )
+    lake_dir = tmp_path / "lake"
+    sweep = load_sweep(path)
+    trains = [c.keys["train"] for c in sweep.cells]
+    proc = subprocess.Popen(
+        [*PLDMM, "sweep", "run", str(path), "--lake", str(lake_dir), "--jobs", "2", "--json"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        works = [lake_dir / "_work" / "models" / t.key for t in trains]
+        _wait_for(lambda: all(w.is_dir() and any(w.glob("checkpoint*.pt")) for w in works))
+        workers = [
+            c for c in _children(proc.pid) if "spawn" in Path(f"/proc/{c}/cmdline").read_text()
+        ]
+        assert len(workers) == 2, workers
+        os.kill(workers[0], signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr[-2000:]
+    assert stderr.count("retry") == 2, stderr[-2000:]
+    assert {c["state"] for c in json.loads(stdout)["cells"]} == {"done"}
+    lake = open_lake(lake_dir)
+    assert all(lake.exists(t.kind, t.key) for t in trains) and lake.verify() == []
+    assert not any(_alive(w) for w in workers)
+
+
 def test_killed_driver_rerun_does_only_the_missing_work(tmp_path, tiny_doc):
     path, lake_dir = write_sweep(tmp_path, tiny_doc, "[axes]\nseed = [0]\n"), tmp_path / "lake"
     sweep = load_sweep(path)

@@ -45,7 +45,6 @@ def run_unit(task: UnitTask) -> dict:
 
     torch.set_num_threads(task.threads)
     set_command(task.command or None)
-    stopping.set_deadline(task.deadline, task.deadline_text)  # a signal's request is kept
     spec = spec_from_dict(copy.deepcopy(task.doc))
     ctx = make_context(open_lake(task.lake), spec, Reporter(enabled=False))
     if ctx.keys[task.stage].key != task.key:  # the driver and the worker must agree
@@ -54,6 +53,7 @@ def run_unit(task: UnitTask) -> dict:
             f"{task.key} (different code or library versions on the worker?)"
         )
     t0 = time.perf_counter()
+    stopping.set_deadline(task.deadline, task.deadline_text)  # a signal's request is kept
     o = run_stage(ctx, task.stage)
     return {"stage": o.stage, "key": o.key, "cached": o.cached, "seconds": time.perf_counter() - t0}
 
@@ -104,7 +104,7 @@ def _init_worker(threads: int, parent: int) -> None:
 
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ["MKL_NUM_THREADS"] = str(threads)
-    stopping.install(escalate=False)  # SIGTERM: stop at the next stop point
+    stopping.install_in_worker()  # SIGTERM in a unit: stop it at its next stop point
     _exit_with(parent)
 
 

@@ -116,7 +116,13 @@ def run_sweep(
             break
         for handle, outcome in executor.wait(list(running)):
             key = running.pop(handle)
-            if isinstance(outcome, BaseException) and executor.retryable(outcome):
+            lost = isinstance(outcome, BaseException) and executor.retryable(outcome)
+            if lost and stopping.requested() is not None:  # its worker ended on the request
+                outcome = stopping.Stopped(
+                    f"{units[key].stage}: its worker ended on the stop request; it resumes "
+                    "from its last save"
+                )
+            elif lost:
                 attempts[key] = attempts.get(key, 1) + 1
                 if attempts[key] <= MAX_ATTEMPTS:
                     del state.status[key]  # submitted again by the next round

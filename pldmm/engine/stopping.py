@@ -129,30 +129,41 @@ def signalled() -> bool:
     return _request.signals > 0
 
 
-def _handler(escalate: bool) -> Callable[[int, object], None]:
-    def handle(signum: int, _frame: object) -> None:
-        _request.signals += 1
-        if escalate and _request.signals > 1:
-            signal.signal(signum, signal.SIG_DFL)  # the second signal: as a kill would
-            signal.raise_signal(signum)
-        request(signal.Signals(signum).name)
-
-    return handle
+def _command_handler(signum: int, _frame: object) -> None:
+    """A command's (a driver's): the first signal requests a stop, the second ends it."""
+    _request.signals += 1
+    if _request.signals > 1:
+        signal.signal(signum, signal.SIG_DFL)  # the second signal: as a kill would
+        signal.raise_signal(signum)
+    request(signal.Signals(signum).name)
 
 
-def install(escalate: bool = True) -> dict[int, object]:
-    """SIGTERM and SIGUSR1 request a stop, for the process's life (a local sweep worker's,
-    whose driver passes signals on; a worker never ends itself on a second signal, since it
-    may get both the scheduler's copy and its driver's: it ends with its driver,
-    :func:`pldmm.engine.executors._exit_with`). In the main thread only (elsewhere Python
-    refuses handlers). Returns the previous handlers."""
+def _worker_handler(signum: int, _frame: object) -> None:
+    """A local sweep worker's: any number of signals is one request (the scheduler's copy and
+    its driver's may both come). A worker never ends itself on a signal: it ends with its
+    driver (:func:`pldmm.engine.executors._exit_with`), or with its pool's queues. A pool one
+    of whose workers died terminates the others (SIGTERM) and joins them: a busy one stops
+    its unit at the next stop point, and each then finds its queue closed and ends
+    (``tests/test_sweep.py``, a worker killed beside a busy one)."""
+    _request.signals += 1
+    request(signal.Signals(signum).name)
+
+
+def _install(handler: Callable[[int, object], None]) -> dict[int, object]:
+    """``handler`` for :data:`SIGNALS`, in the main thread only (elsewhere Python refuses
+    handlers); the previous handlers."""
     previous: dict[int, object] = {}
     if threading.current_thread() is threading.main_thread():
-        handle = _handler(escalate)
         for name in SIGNALS:
             if (sig := getattr(signal, name, None)) is not None:
-                previous[sig] = signal.signal(sig, handle)
+                previous[sig] = signal.signal(sig, handler)
     return previous
+
+
+def install_in_worker() -> None:
+    """SIGTERM and SIGUSR1 stop a local sweep worker's unit at its next stop point, for the
+    process's life (:func:`_worker_handler`)."""
+    _install(_worker_handler)
 
 
 @contextlib.contextmanager
@@ -164,7 +175,7 @@ def on_request(stop_after: str | None = None) -> Iterator[None]:
     reset()
     if stop_after is not None:
         set_deadline(time.time() + parse_duration(stop_after), f"--stop-after {stop_after}")
-    previous = install()
+    previous = _install(_command_handler)
     try:
         yield
     finally:
