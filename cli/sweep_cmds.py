@@ -356,6 +356,9 @@ def run_cmd(
         with the_lake.record_writer(record) as own, stopping.on_request(stop_after):
             if not own:
                 typer.echo(f"warning: {_other_driver(the_lake, sweep.name, record)}", err=True)
+            if (at := stopping.deadline()) is not None:  # a batch log says when it will end
+                when = time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime(at))
+                reporter.log(f"sweep {sweep.name}: stops at the next stop point after {when}")
             state = run_sweep(sweep, the_lake, uri, ex, on_event, held)
             why = stopping.requested()
     finally:
