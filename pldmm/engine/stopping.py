@@ -78,7 +78,7 @@ def deadline_text() -> str:
 
 
 def reset() -> None:
-    """No request and no deadline (each command starts so, and each sweep worker's unit)."""
+    """No request and no deadline (each command starts and ends so)."""
     _request.reason, _request.deadline, _request.deadline_text = None, None, ""
     _request.signals = 0
 
