@@ -18,6 +18,7 @@ import typer
 from rich.table import Table
 
 from pldmm.engine import stopping
+from pldmm.engine.cache import OMRL_CODES
 from pldmm.engine.progress import Reporter
 from pldmm.engine.runner import run_pipeline
 from pldmm.engine.spec import load_spec, named_file
@@ -25,6 +26,7 @@ from pldmm.lake.remote import open_lake
 from pldmm.stages import check_stage, make_context, run_stage
 from pldmm_offline.families import PluginError, list_families, load_plugin_families
 from pldmm_offline.methods.registry import get_method
+from pldmm_offline.omrl.registry import methods as omrl_methods
 
 from . import (  # noqa: F401  (register the subcommand groups)
     bench_cmds,
@@ -60,7 +62,16 @@ def _compared(r: dict) -> dict[str, dict]:
     """The methods a result row reports next to PLDMM, by table name: the oracle, then each
     [baselines] method in order."""
     rows = {"oracle": r["oracle"]} if "oracle" in r else {}
-    return rows | {get_method(c).title: v for c, v in r.get("baselines", {}).items()}
+    models = {c: v for c, v in r.get("baselines", {}).items() if c not in OMRL_CODES}
+    return rows | {get_method(c).title: v for c, v in models.items()}
+
+
+def _policies(r: dict) -> dict[str, dict]:
+    """The offline meta-RL policies' final returns in a result row (their rows sit under
+    "baselines" too, without an error), by their class names."""
+    names = {code: cls.__name__ for code, (_, cls) in omrl_methods().items()}
+    got = r.get("baselines", {})
+    return {f"{names[c]} return": got[c]["policy_return"] for c in OMRL_CODES if c in got}
 
 
 def print_results(results: list[dict]) -> None:
@@ -71,7 +82,8 @@ def print_results(results: list[dict]) -> None:
     others = list(_compared(results[0])) if results else []  # one column group per method
     cols = ["task", "range", "prediction error", "per-step error", "MPC return"]
     cols += [f"{name} {what}" for name in others for what in ("error", "MPC")]
-    for col in cols + [f.split("_")[0].upper() + " return" for f in extra]:
+    policies = list(_policies(results[0])) if results else []
+    for col in cols + [f.split("_")[0].upper() + " return" for f in extra] + policies:
         table.add_column(col, justify="right")
     for r in results:
         row = [
@@ -86,7 +98,7 @@ def print_results(results: list[dict]) -> None:
                 _fmt(o["prediction_error"]),
                 _fmt(o["mpc_return"]) if "mpc_return" in o else "-",
             ]
-        table.add_row(*row, *[_fmt(r[f]) for f in extra])
+        table.add_row(*row, *[_fmt(r[f]) for f in extra], *map(_fmt, _policies(r).values()))
     out.print(table)
 
 

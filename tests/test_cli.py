@@ -403,6 +403,9 @@ def test_omrl_quick_runs_end_to_end_with_every_method(tmp_path):
     folder = tb / doc["pipeline"]["name"]
     assert all(len(list(f.glob("events.out.tfevents.*"))) == 1 for f in folder.iterdir())
     _check_event_files(folder, rows, Lake(tmp_path / "lake"), again.stdout)
+    table = runner.invoke(app, ["run", str(pipe), "--lake", str(tmp_path / "lake"), "-q", *sets])
+    assert table.exit_code == 0, table.output  # the printed table: each policy's return
+    assert all(f"{name} return" in table.stdout for name in ("FOCAL", "MACAW", "MerPO"))
     assert len(rows) == 1 and {"focal", "macaw", "merpo"} <= set(doc)
     for row in rows:
         assert math.isfinite(row["combo_return"]["mean"])
