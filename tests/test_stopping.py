@@ -100,6 +100,26 @@ def test_a_deadline_stops_pldmm_run_at_the_training_and_the_rerun_resumes(tmp_pa
     assert stopping.requested() is None  # the command put things back
 
 
+def _sigterm_once_training(tmp_path, sweep, work, extra=(), after_s=0.0, wait_s=120.0):
+    """``sweep run`` of ``sweep`` on ``tmp_path/lake`` in its own process, SIGTERM to the
+    driver alone ``after_s`` after its training wrote its first checkpoint into ``work``:
+    (exit code, the driver's stderr)."""
+    err = tmp_path / "driver.err"
+    cmd = [*PLDMM_CLI, "sweep", "run", str(sweep), "--lake", str(tmp_path / "lake"), "--quiet"]
+    with err.open("w") as sink:
+        proc = subprocess.Popen([*cmd, *extra], stdout=subprocess.DEVNULL, stderr=sink)
+        try:
+            _wait_for(lambda: work.is_dir() and any(work.glob("checkpoint*.pt")), timeout=wait_s)
+            time.sleep(after_s)
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return rc, err.read_text()
+
+
 def test_sigterm_stops_a_sweep_worker_at_a_checkpoint_and_the_record_says_stopped(
     tmp_path, tiny_doc
 ):
@@ -109,25 +129,10 @@ def test_sigterm_stops_a_sweep_worker_at_a_checkpoint_and_the_record_says_stoppe
     path = _long_training(tmp_path, tiny_doc)
     lake_dir = tmp_path / "lake"
     train = load_sweep(path).cells[0].keys["train"]
-    err = tmp_path / "driver.err"
-    with err.open("w") as sink:
-        proc = subprocess.Popen(
-            [*PLDMM_CLI, "sweep", "run", str(path), "--lake", str(lake_dir), "--quiet"],
-            stdout=subprocess.DEVNULL,
-            stderr=sink,
-        )
-        try:
-            work = lake_dir / "_work" / "models" / train.key
-            _wait_for(lambda: work.is_dir() and any(work.glob("checkpoint*.pt")))
-            time.sleep(0.5)  # some steps past the first checkpoint
-            proc.send_signal(signal.SIGTERM)
-            rc = proc.wait(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-    assert rc == stopping.STOPPED_EXIT, err.read_text()
-    last = err.read_text().strip().splitlines()[-1]
+    work = lake_dir / "_work" / "models" / train.key
+    rc, err = _sigterm_once_training(tmp_path, path, work, after_s=0.5)
+    assert rc == stopping.STOPPED_EXIT, err
+    last = err.strip().splitlines()[-1]
     assert last.startswith("stopped (SIGTERM): 1 units stopped at their checkpoints"), last
     lake = open_lake(lake_dir)
     assert not lake.exists("models", train.key)
@@ -177,26 +182,14 @@ def test_sigterm_to_a_ray_driver_cancels_its_units_and_exits_75(tmp_path, tiny_d
     last periodic save): the driver still ends with exit 75 and a record that says stopped."""
     pytest.importorskip("ray", reason="Ray is a dev dependency: make venv installs it")
     path = _long_training(tmp_path, tiny_doc)
-    lake_dir = tmp_path / "lake"
     train = load_sweep(path).cells[0].keys["train"]
-    err = tmp_path / "driver.err"
-    cmd = [*PLDMM_CLI, "sweep", "run", str(path), "--lake", str(lake_dir), "--quiet"]
-    with err.open("w") as sink:
-        proc = subprocess.Popen(
-            [*cmd, "--executor", "ray", "--jobs", "1"], stdout=subprocess.DEVNULL, stderr=sink
-        )
-        try:
-            work = lake_dir / "_work" / "models" / train.key
-            _wait_for(lambda: work.is_dir() and any(work.glob("checkpoint*.pt")), timeout=300)
-            proc.send_signal(signal.SIGTERM)
-            rc = proc.wait(timeout=120)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-    assert rc == stopping.STOPPED_EXIT, err.read_text()[-2000:]
-    assert "stopped (SIGTERM): 1 units stopped" in err.read_text()
-    record = open_lake(lake_dir).read_record("sweep-t")
+    work = tmp_path / "lake" / "_work" / "models" / train.key
+    rc, err = _sigterm_once_training(
+        tmp_path, path, work, ["--executor", "ray", "--jobs", "1"], wait_s=300
+    )
+    assert rc == stopping.STOPPED_EXIT, err[-2000:]
+    assert "stopped (SIGTERM): 1 units stopped" in err
+    record = open_lake(tmp_path / "lake").read_record("sweep-t")
     assert [c["state"] for c in record["cells"]] == ["stopped"]
     assert "cancelled on request" in record["cells"][0]["reason"]
 

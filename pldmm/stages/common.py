@@ -105,18 +105,22 @@ class WorkUnits:
         """Write the ``.npz`` unit ``name`` whole."""
         self.work.put_file_unit(f"{name}.npz", lambda p: write_npz(p, arrays))
 
+    def _file(self, name: str, write: Callable[[Path], object]) -> Path:
+        """:meth:`~pldmm.lake.work.WorkArea.file_unit`, with a stop point before a missing
+        unit is computed (its seal checked once)."""
+        if (path := self.work.ready_file_unit(name)) is not None:
+            return path
+        stopping.check(f"unit {name}")
+        return self.work.put_file_unit(name, write)
+
     def json(self, name: str, compute: Callable[[], dict]) -> dict:
-        """The JSON unit ``name``, computed first if it is missing (a stop point)."""
-        if not self.has(name):
-            stopping.check(f"unit {name}")
-        path = self.work.file_unit(f"{name}.json", lambda p: p.write_text(json.dumps(compute())))
+        """The JSON unit ``name``, computed first if it is missing."""
+        path = self._file(f"{name}.json", lambda p: p.write_text(json.dumps(compute())))
         return json.loads(path.read_text())
 
     def arrays(self, name: str, compute: Callable[[], dict[str, np.ndarray]]) -> Path:
-        """The ``.npz`` unit ``name``, computed first if it is missing (a stop point)."""
-        if not self.has(name, ".npz"):
-            stopping.check(f"unit {name}")
-        return self.work.file_unit(f"{name}.npz", lambda p: write_npz(p, compute()))
+        """The ``.npz`` unit ``name``, computed first if it is missing."""
+        return self._file(f"{name}.npz", lambda p: write_npz(p, compute()))
 
 
 def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
